@@ -1,0 +1,19 @@
+"""mpnc_jax: differentiable nonlinear control in JAX.
+
+Riccati solvers, LQR and SDRE control, an open helicopter truth model, and the
+Model Predictive Neural Control (MPNC) method of Wan & Bogdanov.
+
+Precision: Riccati solves, trim and linearization need float64. mpnc_jax does
+not change JAX's global settings at import; call ``mpnc_jax.enable_x64()`` (or
+``jax.config.update("jax_enable_x64", True)``) before use. The ``mpnc`` CLI and
+the test-suite do this themselves.
+"""
+
+__version__ = "0.1.0"
+
+
+def enable_x64(enable: bool = True) -> None:
+    """Turn on JAX float64 (``jax_enable_x64``). Needed for Riccati, trim, linearization."""
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(enable))
