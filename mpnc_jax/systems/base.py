@@ -50,3 +50,32 @@ class Plant(struct.PyTreeNode, abc.ABC):
         """Eq. 3 overshoot: amount by which ``u_trim + u`` exceeds the limits (0 inside)."""
         c = self.u_trim + u
         return c - jnp.clip(c, -self.u_limits, self.u_limits)
+
+
+class Task(struct.PyTreeNode, abc.ABC):
+    """What the plant must track: desired state and tracking error, in controller space.
+
+    ``desired(x, k)`` returns ``x_des (n_x,)`` at sample ``k`` (an int or traced int),
+    possibly depending on the current state (the helicopter projects the target
+    into the body frame, eq. 14). ``error(x, x_des)`` returns ``e (n_x,)``, by
+    default ``x - x_des``; tasks with angles override it to wrap them.
+    """
+
+    @abc.abstractmethod
+    def desired(self, x: jax.Array, k: jax.Array) -> jax.Array: ...
+
+    def error(self, x: jax.Array, x_des: jax.Array) -> jax.Array:
+        return x - x_des
+
+    def tracking_error(self, x: jax.Array, k: jax.Array) -> jax.Array:
+        """``error(x, desired(x, k))``: the e of eq. 3, differentiable in x (eq. 15)."""
+        return self.error(x, self.desired(x, k))
+
+
+class SetpointTask(Task):
+    """Regulate to a constant set point ``x_ref (n_x,)`` (zero by default)."""
+
+    x_ref: jax.Array
+
+    def desired(self, x, k):
+        return jnp.broadcast_to(self.x_ref, x.shape)
