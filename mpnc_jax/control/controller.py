@@ -22,7 +22,7 @@ import abc
 from flax import struct
 
 
-class Controller(struct.PyTreeNode, abc.ABC):
+class Controller(struct.PyTreeNode, abc.ABC, kw_only=True):
     """Abstract controller; see the module docstring for the protocol."""
 
     update_every: int = struct.field(pytree_node=False, default=1)
