@@ -1,0 +1,145 @@
+"""The helicopter as a :class:`mpnc_jax.systems.base.Plant`: truth model + SDRE design model.
+
+* ``step(s, u)``: the 26-state truth model (``truth.step``) with the absolute
+  command ``c = u_trim + u`` (saturated at the paper's limits inside the truth
+  model, before the servos), ``dt = 0.097`` s.
+* ``observe(s)``: the paper's 12-state controller vector
+  (u, w, q, theta, v, p, phi, r, psi, x, y, z), read off the truth state.
+* ``sdc(x)``: ``(Phi(x), Gamma)`` where ``Phi(x) = expm(A(x) dt)`` from the 6DOF
+  SDC of the paper's Figure 4 and ``Gamma`` is the zero-order hold over ``dt`` of
+  ``(A(x), B_r)``, ``B_r`` the *quasi-steady* control linearization of the truth
+  model at hover trim (rotor, inflow and servo states residualized; see
+  ``design.quasi_steady_gamma`` for why not the one-sample perturbation).
+
+``u_trim`` is the hover trim command at the design altitude: controllers output
+deviations from it. Build with :func:`hover_plant` (trims in float64).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mpnc_jax.systems.envelope import (
+    CRASH_ATTITUDE,
+    CRASH_ENVELOPE,
+    CRASH_GROUND,
+    CRASH_NONFINITE,
+    CRASH_TRACKING,
+    CrashMonitor,
+)
+from mpnc_jax.systems.base import Plant
+from mpnc_jax.systems.helicopter import design, truth
+from mpnc_jax.systems.helicopter.linearize import linearize
+from mpnc_jax.systems.helicopter.params import HelicopterParams
+from mpnc_jax.systems.helicopter.trim import trim
+
+_DEG = math.pi / 180.0
+
+
+class HelicopterPlant(Plant):
+    """Truth model and design model of the UH-60-class helicopter (units: ft, slug, s, rad).
+
+    Fields: ``params`` (HelicopterParams), ``c_trim (4,)`` hover trim command
+    (rad), ``s_trim (26,)`` hover trim state at the design point, ``B_r (12, 4)``
+    quasi-steady input matrix of the design model.
+    """
+
+    params: HelicopterParams
+    c_trim: jax.Array
+    s_trim: jax.Array
+    B_r: jax.Array
+
+    n_state: int = struct.field(pytree_node=False, default=truth.N_STATE)
+    n_x: int = struct.field(pytree_node=False, default=12)
+    n_u: int = struct.field(pytree_node=False, default=truth.N_U)
+
+    @property
+    def dt(self) -> float:
+        return self.params.dt
+
+    @property
+    def u_trim(self) -> jax.Array:
+        return self.c_trim
+
+    @property
+    def u_limits(self) -> jax.Array:
+        return truth.control_limits(self.params)
+
+    @property
+    def trim_attitude(self) -> jax.Array:
+        """(theta_trim, phi_trim), rad: the hover trim pitch and roll (roll/pitch reference)."""
+        return jnp.stack([self.s_trim[7], self.s_trim[6]])
+
+    def step(self, s, u):
+        return truth.step(self.params, s, self.c_trim + u)
+
+    def observe(self, s):
+        return design.controller_state(s)
+
+    def sdc(self, x):
+        return design.design_sdc(self.params, x, self.B_r, self.params.dt)
+
+    def initial_state(self, pos_ned, psi=0.0) -> jax.Array:
+        """Hover trim state moved to ``pos_ned (3,)`` ft with heading ``psi`` rad.
+
+        The trim is heading-independent (no wind), so only position and psi change.
+        """
+        s = self.s_trim
+        s = s.at[9:12].set(jnp.asarray(pos_ned, s.dtype))
+        return s.at[8].set(jnp.asarray(psi, s.dtype))
+
+
+def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0) -> HelicopterPlant:
+    """Trim at hover at ``altitude_ft`` and build the plant (eager; needs float64)."""
+    params = HelicopterParams() if params is None else params
+    tr = trim(params, 0.0, altitude_ft)
+    if not bool(tr.converged):
+        raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
+    A, B = linearize(params, tr.s, tr.c)
+    # residualize every non-rigid state (rotor, inflow, servo); rows in controller order
+    B_r = design.quasi_steady_input(A, B, np.asarray(design.TRUTH_TO_CONTROLLER))
+    return HelicopterPlant(params=params, c_trim=tr.c, s_trim=tr.s, B_r=B_r)
+
+
+class HelicopterCrashMonitor(CrashMonitor):
+    """Crash / loss-of-tracking / envelope tests for helicopter flights (documented thresholds).
+
+    * non-finite truth state;
+    * ground: altitude ``-z`` below ``min_altitude_ft`` (0 ft);
+    * attitude: ``|phi|`` or ``|theta|`` above ``max_attitude_rad`` (60 deg);
+    * lost tracking: inertial position error above ``max_position_error_ft`` (60 ft);
+    * model envelope: vortex-ring descent (inertial descent rate above
+      ``vrs_fraction`` (0.3) of the hover induced velocity ``v_h`` while horizontal
+      speed is below ``v_h``, where momentum/Pitt-Peters inflow is invalid),
+      airspeed above ``max_speed_ftps`` (250 ft/s), or flapping above
+      ``max_flap_rad`` (15 deg, blade/droop-stop limits).
+    """
+
+    max_position_error_ft: float = 60.0
+    max_attitude_rad: float = 60.0 * _DEG
+    min_altitude_ft: float = 0.0
+    v_h_ftps: float = 38.9
+    vrs_fraction: float = 0.3
+    max_speed_ftps: float = 250.0
+    max_flap_rad: float = 15.0 * _DEG
+
+    def check(self, s, x, e):
+        pos_err = jnp.sqrt(jnp.sum(e[9:12] ** 2))
+        R = design.rotation_body_to_ned(s[8], s[7], s[6])
+        v_ned = R @ s[0:3]
+        horiz = jnp.sqrt(v_ned[0] ** 2 + v_ned[1] ** 2)
+        vrs = (v_ned[2] > self.vrs_fraction * self.v_h_ftps) & (horiz < self.v_h_ftps)
+        speed = jnp.sqrt(jnp.sum(s[0:3] ** 2))
+        flap = jnp.sqrt(s[13] ** 2 + s[14] ** 2)
+        envelope = vrs | (speed > self.max_speed_ftps) | (flap > self.max_flap_rad)
+        code = jnp.int32(0)
+        code = jnp.where(envelope, CRASH_ENVELOPE, code)
+        code = jnp.where(pos_err > self.max_position_error_ft, CRASH_TRACKING, code)
+        code = jnp.where((jnp.abs(s[6]) > self.max_attitude_rad) | (jnp.abs(s[7]) > self.max_attitude_rad), CRASH_ATTITUDE, code)
+        code = jnp.where(-s[11] < self.min_altitude_ft, CRASH_GROUND, code)
+        code = jnp.where(jnp.all(jnp.isfinite(s)), code, CRASH_NONFINITE)
+        return code.astype(jnp.int32)
