@@ -33,7 +33,7 @@ from mpnc_jax.systems.envelope import (
 )
 from mpnc_jax.systems.base import Plant
 from mpnc_jax.systems.helicopter import design, truth
-from mpnc_jax.systems.helicopter.linearize import linearize
+from mpnc_jax.systems.helicopter.linearize import fast_indices, linearize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 from mpnc_jax.systems.helicopter.trim import trim
 
@@ -100,7 +100,10 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
     A, B = linearize(params, tr.s, tr.c)
-    # residualize every non-rigid state (rotor, inflow, servo); rows in controller order
+    # residualize the dynamic non-rigid states (rotor, inflow, servo; the tail inflow
+    # only when it is dynamic); rows come out in controller order
+    keep = np.concatenate([np.arange(12), np.asarray(fast_indices(params), dtype=np.int64)])
+    A, B = A[np.ix_(keep, keep)], B[keep]
     B_r = design.quasi_steady_input(A, B, np.asarray(design.TRUTH_TO_CONTROLLER))
     return HelicopterPlant(params=params, c_trim=tr.c, s_trim=tr.s, B_r=B_r)
 

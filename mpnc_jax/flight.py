@@ -1,0 +1,244 @@
+"""Closed-loop flights: a controller against a truth plant over a whole trajectory.
+
+The flight is cut into *chunks* of ``controller.update_every`` samples. Each
+chunk calls ``controller.plan`` once (MPNC trains over its horizon there; feedback
+laws do nothing) and then ``controller.act`` + ``truth.step`` for every sample of
+the chunk. The same chunk functions serve two drivers, so there is one code path:
+
+* :func:`fly` runs chunk by chunk from Python (two jitted functions, ``plan`` and
+  ``advance``), shows a progress bar and measures each update's latency;
+* :func:`fly_scan` runs the whole flight in one ``lax.scan``: jit it, vmap it over
+  a batch of plants, targets or initial states.
+
+Crash handling: after every truth step a :class:`CrashMonitor` returns an integer
+code (``CRASH_REASONS``). The first non-zero code ends the scored part of the
+flight: the state is frozen from then on, stage costs are masked out, and the
+result says when (``crash_step``) and why (``crash_code``).
+
+Stage cost (eq. 3) is scored with ``CostWeights`` from :mod:`mpnc_jax.mpnc.cost`:
+``e'Qe + u'Ru + u_over' R_sat u_over`` with ``u`` the deviation from trim.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mpnc_jax.mpnc.cost import CostWeights, stage_cost
+from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
+from mpnc_jax.progress import Progress
+
+class FlightState(NamedTuple):
+    """Carried through the flight: truth state, controller state, crash bookkeeping."""
+
+    s: jax.Array
+    cstate: Any
+    code: jax.Array  # int32 crash code, 0 while alive
+    crash_step: jax.Array  # int32 sample index of the crash, -1 while alive
+
+
+class StepRecord(NamedTuple):
+    """Per-sample record (arrays gain a leading time axis in a flight)."""
+
+    k: jax.Array
+    s: jax.Array  # truth state at k (before the step)
+    x: jax.Array  # controller state at k
+    x_des: jax.Array
+    e: jax.Array
+    u: jax.Array  # control deviation from trim
+    c: jax.Array  # commanded absolute control after saturation
+    cost: jax.Array  # eq. 3 stage cost (0 once crashed or past the end)
+    scored: jax.Array  # bool: sample counted (alive and inside the flight)
+    info: Any
+
+
+class FlightSpec(struct.PyTreeNode):
+    """What to fly: truth plant, controller (with its model plant), task, weights, monitor."""
+
+    truth: Any
+    model: Any
+    controller: Any
+    task: Any
+    weights: CostWeights
+    monitor: CrashMonitor
+    n_steps: int = struct.field(pytree_node=False)
+
+    @property
+    def n_chunks(self) -> int:
+        u = self.controller.update_every
+        return -(-self.n_steps // u)
+
+
+def init_flight(spec: FlightSpec, s0, key) -> FlightState:
+    cstate = spec.controller.init(spec.model, spec.task, s0, key)
+    return FlightState(s0, cstate, jnp.int32(0), jnp.int32(-1))
+
+
+def plan_chunk(spec: FlightSpec, fs: FlightState, j):
+    """Controller update at the start of chunk ``j`` (sample ``j * update_every``)."""
+    k0 = jnp.asarray(j, jnp.int32) * spec.controller.update_every
+    cstate, pinfo = spec.controller.plan(spec.model, spec.task, fs.cstate, fs.s, k0)
+    return fs._replace(cstate=cstate), pinfo
+
+
+def advance_chunk(spec: FlightSpec, fs: FlightState, j):
+    """Act and step the truth plant for the ``update_every`` samples of chunk ``j``."""
+    U = spec.controller.update_every
+
+    def one(fs: FlightState, i):
+        k = jnp.asarray(j, jnp.int32) * U + i
+        x = spec.truth.observe(fs.s)
+        x_des = spec.task.desired(x, k)
+        e = spec.task.error(x, x_des)
+        u, cstate, ainfo = spec.controller.act(spec.model, spec.task, fs.cstate, fs.s, k)
+        alive = fs.code == 0
+        inside = k < spec.n_steps
+        scored = alive & inside
+        s_next = spec.truth.step(fs.s, u)
+        s_next = jnp.where(scored, s_next, fs.s)
+        x_next = spec.truth.observe(s_next)
+        e_next = spec.task.tracking_error(x_next, k + 1)
+        new_code = jnp.where(scored, spec.monitor.check(s_next, x_next, e_next), 0)
+        crashed_now = (fs.code == 0) & (new_code != 0)
+        cost = jnp.where(scored, stage_cost(spec.model, spec.weights, e, u), 0.0)
+        rec = StepRecord(k, fs.s, x, x_des, e, u, spec.truth.commanded(u), cost, scored, ainfo)
+        fs = FlightState(
+            s_next,
+            cstate,
+            jnp.where(fs.code == 0, new_code, fs.code).astype(jnp.int32),
+            jnp.where(crashed_now, k + 1, fs.crash_step).astype(jnp.int32),
+        )
+        return fs, rec
+
+    return jax.lax.scan(one, fs, jnp.arange(U, dtype=jnp.int32))
+
+
+def _chunk(spec, fs, j):
+    fs, pinfo = plan_chunk(spec, fs, j)
+    fs, recs = advance_chunk(spec, fs, j)
+    return fs, (pinfo, recs)
+
+
+def _flatten_chunks(tree, n_steps):
+    """(n_chunks, U, ...) -> (n_steps, ...)."""
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:n_steps], tree)
+
+
+class FlightResult(NamedTuple):
+    """A finished flight. Per-sample arrays have a leading axis of length ``n_steps``."""
+
+    records: StepRecord
+    plan_info: Any  # per chunk (n_chunks, ...)
+    final: FlightState
+    update_seconds: Any  # per-chunk wall seconds of plan (None for fly_scan)
+    wall_seconds: float | None
+    compile_seconds: float | None
+
+
+def fly_scan(spec: FlightSpec, s0, key) -> tuple[StepRecord, Any, FlightState]:
+    """Whole flight in one ``lax.scan`` (pure; jit and vmap it). Returns (records, plan_info, final)."""
+    fs = init_flight(spec, s0, key)
+    fs, (pinfo, recs) = jax.lax.scan(
+        lambda fs, j: _chunk(spec, fs, j), fs, jnp.arange(spec.n_chunks, dtype=jnp.int32)
+    )
+    return _flatten_chunks(recs, spec.n_steps), pinfo, fs
+
+
+def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None) -> FlightResult:
+    """Fly ``spec`` from truth state ``s0`` and return a :class:`FlightResult`.
+
+    ``jit_whole`` (default: True for controllers with ``update_every == 1`` style
+    feedback laws that need no per-update timing, i.e. when ``progress`` is off)
+    compiles the whole flight as one program; otherwise the flight runs chunk by
+    chunk from Python with a progress bar and per-update latency measurement.
+    Validates ``s0`` eagerly (shape, finiteness).
+    """
+    s0 = jnp.asarray(s0)
+    if s0.shape != (spec.truth.n_state,):
+        raise ValueError(f"s0 must have shape ({spec.truth.n_state},), got {s0.shape}")
+    if not bool(jnp.all(jnp.isfinite(s0))):
+        raise ValueError("s0 contains non-finite values")
+    key = jax.random.PRNGKey(0) if key is None else key
+    if jit_whole is None:
+        jit_whole = not progress
+    if jit_whole:
+        t0 = time.perf_counter()
+        compiled = jax.jit(fly_scan).lower(spec, s0, key).compile()
+        t1 = time.perf_counter()
+        recs, pinfo, fs = jax.block_until_ready(compiled(spec, s0, key))
+        t2 = time.perf_counter()
+        return FlightResult(recs, pinfo, fs, None, t2 - t1, t1 - t0)
+
+    t0 = time.perf_counter()
+    init_j = jax.jit(init_flight)
+    plan_j = jax.jit(plan_chunk)
+    adv_j = jax.jit(advance_chunk)
+    fs = jax.block_until_ready(init_j(spec, s0, key))
+    j0 = jnp.int32(0)
+    plan_c = plan_j.lower(spec, fs, j0).compile()
+    fs_p, _ = plan_c(spec, fs, j0)
+    adv_c = adv_j.lower(spec, fs_p, j0).compile()
+    t1 = time.perf_counter()
+    bar = Progress(spec.n_chunks, desc=progress if isinstance(progress, str) else "flight", enabled=bool(progress))
+    pinfos, recs, lat = [], [], []
+    for j in range(spec.n_chunks):
+        jj = jnp.int32(j)
+        ta = time.perf_counter()
+        fs, pinfo = jax.block_until_ready(plan_c(spec, fs, jj))
+        lat.append(time.perf_counter() - ta)
+        fs, rec = adv_c(spec, fs, jj)
+        pinfos.append(pinfo)
+        recs.append(rec)
+        bar.update(1, crashed=int(fs.code) != 0 if j % 8 == 7 else None)
+    jax.block_until_ready(fs)
+    t2 = time.perf_counter()
+    bar.close()
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    records = _flatten_chunks(stack(recs), spec.n_steps)
+    return FlightResult(records, stack(pinfos), fs, np.asarray(lat), t2 - t1, t1 - t0)
+
+
+def crash_summary(final: FlightState, dt: float) -> dict:
+    code = int(final.code)
+    return {
+        "crashed": code != 0,
+        "crash_code": code,
+        "crash_reason": CRASH_REASONS[code] if code else None,
+        "crash_time_s": float(final.crash_step) * dt if code else None,
+    }
+
+
+def flight_metrics(records: StepRecord, final: FlightState, dt: float, u_limits=None, *, pos_index=(9, 10, 11)) -> dict:
+    """Scalar summary of a flight (numpy floats; JSON-able).
+
+    * ``cost``: accumulated eq. 3 stage cost over the scored samples;
+    * ``rms_position_error_ft`` / ``max_position_error_ft``: norm of the error's
+      position components ``pos_index`` over the scored samples;
+    * ``control_effort``: ``sum_k ||u_k||^2 dt`` (rad^2 s), ``u`` the deviation
+      from trim, over the scored samples;
+    * ``saturation_fraction`` (when ``u_limits (n_u,)`` is given): share of scored
+      samples with any commanded control at its limit;
+    * crash fields from :func:`crash_summary`; ``scored_steps``, ``flight_time_s``.
+    """
+    scored = np.asarray(records.scored)
+    e = np.asarray(records.e)[:, list(pos_index)]
+    pe = np.sqrt(np.sum(e**2, axis=1))[scored]
+    u = np.asarray(records.u)[scored]
+    out = {
+        "cost": float(np.sum(np.asarray(records.cost))),
+        "rms_position_error_ft": float(np.sqrt(np.mean(pe**2))) if pe.size else float("nan"),
+        "max_position_error_ft": float(np.max(pe)) if pe.size else float("nan"),
+        "control_effort": float(np.sum(u**2) * dt),
+        "scored_steps": int(scored.sum()),
+        "flight_time_s": float(scored.sum() * dt),
+    }
+    if u_limits is not None:
+        c = np.abs(np.asarray(records.c))[scored]
+        at_limit = np.any(c >= np.asarray(u_limits) * (1.0 - 1e-9), axis=1)
+        out["saturation_fraction"] = float(at_limit.mean()) if at_limit.size else 0.0
+    out.update(crash_summary(final, dt))
+    return out

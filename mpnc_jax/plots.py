@@ -1,0 +1,91 @@
+"""Plots of flights: the paper's Figure 5 (3-D path with target) and Figure 6 (controls).
+
+Inputs are plain numpy arrays (from ``FlightResult.records`` or a saved ``.npz``),
+so these work on saved runs too. Position is NED in ft; plots show altitude
+``h = -z`` upward, as in the paper. Controls are shown in degrees, absolute
+commanded blade angles, with the limits drawn.
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")  # noqa: E402  (files only; no display needed)
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+CONTROL_NAMES = ("theta0 (0.75R)", "theta1c (lateral)", "theta1s (longitudinal)", "thetaT (tail)")
+
+
+def plot_path_3d(paths: dict, target_xyz: np.ndarray, path_png: str, *, title: str = "Position in the XYZ space", waypoints=None):
+    """Figure 5: 3-D paths (``{label: (n, 3) NED xyz}``) against the target path ``(n, 3)``."""
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    t = np.asarray(target_xyz)
+    ax.plot(t[:, 0], t[:, 1], -t[:, 2], "k--", lw=1.2, label="target")
+    for label, p in paths.items():
+        p = np.asarray(p)
+        ax.plot(p[:, 0], p[:, 1], -p[:, 2], lw=1.5, label=label)
+    if waypoints is not None:
+        for i, w in enumerate(np.asarray(waypoints)):
+            ax.text(w[0], w[1], -w[2], str(i + 1), fontsize=8)
+    ax.set_xlabel("x-position [ft]")
+    ax.set_ylabel("y-position [ft]")
+    ax.set_zlabel("altitude [ft]")
+    ax.set_title(title)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
+
+
+def plot_controls(t: np.ndarray, controls: dict, limits_deg, path_png: str, *, title: str = "Controls"):
+    """Figure 6: absolute commanded controls in deg (``{label: (n, 4) rad}``) against time, limits dashed."""
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    for label, c in controls.items():
+        c = np.rad2deg(np.asarray(c))
+        for i, ax in enumerate(axes):
+            ax.plot(t[: len(c)], c[:, i], lw=1.2, label=label)
+    for i, ax in enumerate(axes):
+        lim = float(limits_deg[i])
+        ax.axhline(lim, color="r", ls=":", lw=1)
+        ax.axhline(-lim, color="r", ls=":", lw=1)
+        ax.set_ylabel(f"{CONTROL_NAMES[i]}\n[deg]", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
+
+
+def plot_errors(t: np.ndarray, pos_err: dict, path_png: str, *, title: str = "Position error"):
+    """Position-error norm against time (``{label: (n,) ft}``)."""
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for label, e in pos_err.items():
+        ax.plot(t[: len(e)], e, label=label)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("|position error| [ft]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
+
+
+def plot_series(x, ys: dict, path_png: str, *, xlabel: str, ylabel: str, title: str = "", logy: bool = False):
+    """Generic line plot (e.g. training cost per update)."""
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for label, y in ys.items():
+        ax.plot(x[: len(y)], y, label=label)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
