@@ -69,7 +69,7 @@ __all__ = [
     "N_X", "N_TRUTH",
     "IU", "IW", "IQ", "ITHETA", "IV", "IP", "IPHI", "IR", "IPSI", "IX", "IY", "IZ",
     "TRUTH_TO_CONTROLLER", "TRUTH_FAST",
-    "controller_state", "rotation_body_to_ned", "inertia_coefficients",
+    "controller_state", "rotation_body_to_ned", "safe_sinc", "inertia_coefficients",
     "drift6", "sdc_A", "sdc_Phi", "design_sdc",
     "quasi_steady_input", "quasi_steady_gamma",
 ]
@@ -105,7 +105,7 @@ def _check_vector(name: str, x, n: int) -> jax.Array:
     return x
 
 
-def _sinc(a: jax.Array) -> jax.Array:
+def safe_sinc(a: jax.Array) -> jax.Array:
     """``sin(a)/a``, exactly 1 at 0, finite value and derivatives everywhere.
 
     Double-``where``: the division never sees a = 0, so its (discarded)
@@ -120,7 +120,7 @@ def _sinc(a: jax.Array) -> jax.Array:
 def _cosm1_over(a: jax.Array) -> jax.Array:
     """``(cos(a) - 1)/a = -sin(a/2) * sinc(a/2)``: 0 at a = 0, smooth everywhere."""
     h = 0.5 * a
-    return -jnp.sin(h) * _sinc(h)
+    return -jnp.sin(h) * safe_sinc(h)
 
 
 def controller_state(s: jax.Array) -> jax.Array:
@@ -226,7 +226,7 @@ def sdc_A(params: HelicopterParams, x: jax.Array, *, exact_heave_gravity: bool =
     A = jnp.zeros((N_X, N_X), dtype=x.dtype)
     # u' = -w q + v r - g sin(theta)
     A = A.at[IU, IW].set(-q / 2).at[IU, IQ].set(-w / 2)
-    A = A.at[IU, ITHETA].set(-g * _sinc(th))
+    A = A.at[IU, ITHETA].set(-g * safe_sinc(th))
     A = A.at[IU, IV].set(r / 2).at[IU, IR].set(v / 2)
     # w' = u q - v p + g (cos theta cos phi - 1)
     A = A.at[IW, IU].set(q / 2).at[IW, IQ].set(u / 2)
@@ -240,7 +240,7 @@ def sdc_A(params: HelicopterParams, x: jax.Array, *, exact_heave_gravity: bool =
     A = A.at[ITHETA, IQ].set(cph).at[ITHETA, IR].set(-sph)
     # v' = -u r + w p + g cos(theta) sin(phi)
     A = A.at[IV, IU].set(-r / 2).at[IV, IW].set(p / 2)
-    A = A.at[IV, IP].set(w / 2).at[IV, IPHI].set(g * cth * _sinc(ph))
+    A = A.at[IV, IP].set(w / 2).at[IV, IPHI].set(g * cth * safe_sinc(ph))
     A = A.at[IV, IR].set(-u / 2)
     # p' = 2 (a2 p q + a3 q r), r' = 2 (a4 p q + a5 q r)
     A = A.at[IP, IQ].set(a2 * p + a3 * r).at[IP, IP].set(a2 * q).at[IP, IR].set(a3 * q)
@@ -333,17 +333,18 @@ def quasi_steady_gamma(A_full: jax.Array, B_full: jax.Array, slow_idx, A_design:
     and inflow lags mean the slow states see only part of the force change
     within that first sample; ``Gamma_1`` therefore under-states the control
     power the design model applies every sample (for a first-order lag of time
-    constant tau = dt in front of a double integrator, ``Gamma_1`` is ~0.3-0.5
-    of the quasi-steady value; tests/test_design.py). Fed to the DARE, that
+    constant tau = dt in front of a double integrator, ``Gamma_1`` is 0.26
+    (position row) and 0.37 (velocity row) of the quasi-steady value, 0.67 and
+    0.80 at tau = 0.02 s; tests/test_design.py). Fed to the DARE, that
     smaller Gamma gives high gains; on this plant structure it produced cyclic
     limit cycles at mode transitions and ~3.5x the control effort (issue 3).
     The quasi-steady Gamma is the lag-free limit: exact as the fast time
     constants go to zero, and it tends to the same ZOH as the actuator-free
     plant (tested on a synthetic system).
     """
-    B_r = quasi_steady_input(A_full, B_full, slow_idx)
     A_design = jnp.asarray(A_design)
-    if A_design.shape != (B_r.shape[0], B_r.shape[0]):
-        raise ValueError(f"quasi_steady_gamma: A_design must be ({B_r.shape[0]}, {B_r.shape[0]}),"
-                         f" got {A_design.shape}")
+    ns = len(np.asarray(slow_idx))
+    if A_design.shape != (ns, ns):
+        raise ValueError(f"quasi_steady_gamma: A_design must be ({ns}, {ns}), got {A_design.shape}")
+    B_r = quasi_steady_input(A_full, B_full, slow_idx)
     return discretize(A_design, B_r, dt)[1]
