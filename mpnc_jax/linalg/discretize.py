@@ -1,0 +1,111 @@
+"""Zero-order-hold discretization and a LAPACK-free matrix exponential.
+
+``jax.scipy.linalg.expm`` solves its Pade system with ``jnp.linalg.solve``
+(LAPACK ``getrf`` on CPU), which can deadlock on a 2-thread CPU when vmapped
+beside another batched LU (see :mod:`mpnc_jax.linalg.solve`). :func:`expm` here
+is the same algorithm family (Higham 2005 scaling and squaring with the
+degree-13 Pade approximant) with the Pade system solved by ``gj_solve``. The
+number of squarings is data dependent but applied through a fixed-length loop
+with ``jnp.where`` so the function stays reverse-mode differentiable and
+vmappable.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from mpnc_jax.linalg.solve import gj_solve
+
+__all__ = ["expm", "discretize", "MAX_SQUARINGS"]
+
+#: Default cap on squarings: exact up to ``||A||_1 <= 5.37 * 2**MAX_SQUARINGS``.
+MAX_SQUARINGS = 20
+
+_THETA13 = 5.371920351148152
+_B13 = (
+    64764752532480000.0, 32382376266240000.0, 7771770303897600.0,
+    1187353796428800.0, 129060195264000.0, 10559470521600.0, 670442572800.0,
+    33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0, 1.0,
+)
+
+
+def _pade13(A: jax.Array) -> jax.Array:
+    b = _B13
+    eye = jnp.eye(A.shape[0], dtype=A.dtype)
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2)
+             + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
+    return gj_solve(V - U, V + U)
+
+
+@functools.partial(jax.jit, static_argnames=("max_squarings",))
+def expm(A: jax.Array, *, max_squarings: int = MAX_SQUARINGS) -> jax.Array:
+    """Matrix exponential of a square (n, n) matrix, no LAPACK.
+
+    Args:
+      A: (n, n) real matrix.
+      max_squarings: static cap on the scaling exponent; inputs with
+        ``||A||_1 > 5.37 * 2**max_squarings`` return NaN (never a silently
+        inaccurate value).
+
+    Returns:
+      ``exp(A)``, (n, n). Matches ``scipy.linalg.expm`` to ~1e-15 relative in
+      float64 on well-scaled inputs.
+    """
+    A = jnp.asarray(A)
+    if not jnp.issubdtype(A.dtype, jnp.inexact):
+        A = A.astype(jnp.result_type(float))
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"expm: A must be square (n, n), got shape {A.shape}")
+    norm1 = jnp.max(jnp.sum(jnp.abs(lax.stop_gradient(A)), axis=0))
+    s = jnp.ceil(jnp.log2(jnp.maximum(norm1, jnp.finfo(A.dtype).tiny) / _THETA13))
+    s = jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
+    R = _pade13(A / (2.0 ** s).astype(A.dtype))
+
+    def square(i, R):
+        return jnp.where(i < s, R @ R, R)
+
+    R = lax.fori_loop(0, max_squarings, square, R)
+    return jnp.where(s <= max_squarings, R, jnp.nan)
+
+
+def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
+    """Zero-order-hold discretization of ``x' = A x + B u`` over a step ``dt``.
+
+    Uses Van Loan's augmented exponential
+    ``expm([[A, B], [0, 0]] dt) = [[Phi, Gamma], [0, I]]``, so that with ``u``
+    held constant over the step ``x[k+1] = Phi x[k] + Gamma u[k]``.
+
+    Args:
+      A: (n, n) continuous-time state matrix (1/s).
+      B: (n, m) continuous-time input matrix.
+      dt: sample time (s), scalar (may be traced).
+
+    Returns:
+      (Phi (n, n), Gamma (n, m)). Same as ``scipy.signal.cont2discrete(...,
+      method="zoh")``. Differentiable in A, B and dt; vmappable.
+    """
+    A = jnp.asarray(A)
+    B = jnp.asarray(B)
+    dtype = jnp.result_type(A, B, dt)
+    if not jnp.issubdtype(dtype, jnp.inexact):
+        dtype = jnp.result_type(float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"discretize: A must be square (n, n), got shape {A.shape}")
+    if B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(f"discretize: B must be ({A.shape[0]}, m), got shape {B.shape}")
+    if jnp.ndim(dt) != 0:
+        raise ValueError(f"discretize: dt must be a scalar, got shape {jnp.shape(dt)}")
+    if not isinstance(dt, jax.core.Tracer) and not float(dt) > 0:
+        raise ValueError(f"discretize: dt must be > 0, got {dt}")
+    n, m = B.shape
+    top = jnp.concatenate([A, B], axis=1).astype(dtype)
+    M = jnp.concatenate([top, jnp.zeros((m, n + m), dtype)], axis=0)
+    E = expm(M * jnp.asarray(dt, dtype))
+    return E[:n, :n], E[:n, n:]

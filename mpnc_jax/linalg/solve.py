@@ -1,0 +1,88 @@
+"""Pure-``jnp`` dense linear solves (Gauss-Jordan with partial pivoting).
+
+Why not ``jnp.linalg.solve``: on CPU it lowers to a LAPACK ``getrf`` custom
+call, and jaxlib 0.10.2 on a 2-thread CPU deadlocks (0% CPU, forever) in
+vmapped programs holding two independent batched ``getrf`` calls (starvation of
+the intra-op pool; see ``shared/reference/riccati.md`` section 3.5). These
+routines use only gathers, outer products and elementwise ops, so they vmap,
+jit, differentiate (ordinary autodiff through the elimination; the pivot
+choice is piecewise constant) and run on any backend.
+
+They are meant for the small systems of control work (n up to a few dozen):
+the elimination is unrolled for ``n <= UNROLL_MAX`` and a ``lax.fori_loop``
+over the same step otherwise. Cost is O(n^2 (n + k)).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["gj_solve", "gj_inv", "UNROLL_MAX"]
+
+#: Largest dimension for which the elimination is unrolled in Python.
+UNROLL_MAX = 32
+
+
+def _gj_step(j, M: jax.Array) -> jax.Array:
+    """One Gauss-Jordan step on the augmented matrix ``M = [A | B]`` (n, n + k).
+
+    ``j`` is a Python int (unrolled) or a traced int (fori_loop): both use the
+    same dynamic indexing.
+    """
+    n = M.shape[0]
+    rows = jnp.arange(n)
+    col = lax.dynamic_index_in_dim(M, j, axis=1, keepdims=False)  # (n,)
+    # Partial pivoting: the largest |entry| at or below the diagonal.
+    cand = jnp.where(rows >= j, jnp.abs(col), -jnp.ones_like(col))
+    p = jnp.argmax(cand)
+    # Swap rows j and p with one gather.
+    perm = jnp.where(rows == j, p, jnp.where(rows == p, j, rows))
+    M = M[perm]
+    pivot_row = lax.dynamic_index_in_dim(M, j, axis=0, keepdims=False)  # (n + k,)
+    pivot = lax.dynamic_index_in_dim(pivot_row, j, axis=0, keepdims=False)
+    pivot_row = pivot_row / pivot
+    factors = lax.dynamic_index_in_dim(M, j, axis=1, keepdims=False)  # (n,)
+    # Eliminate column j from every other row, then put the scaled pivot row back.
+    M = M - factors[:, None] * pivot_row[None, :]
+    is_j = (rows == j)[:, None]
+    return jnp.where(is_j, pivot_row[None, :], M)
+
+
+def gj_solve(A: jax.Array, B: jax.Array) -> jax.Array:
+    """Solve ``A X = B`` by Gauss-Jordan elimination with partial pivoting.
+
+    Args:
+      A: (n, n) nonsingular matrix.
+      B: (n, k) or (n,) right-hand side.
+
+    Returns:
+      X with the shape of ``B``. A singular ``A`` gives inf/NaN entries (no
+      exception: the function is traceable); callers check finiteness.
+
+    Works under ``jit``, ``vmap`` and ``grad``; no LAPACK call.
+    """
+    A = jnp.asarray(A)
+    B = jnp.asarray(B)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"gj_solve: A must be square (n, n), got shape {A.shape}")
+    n = A.shape[0]
+    vector = B.ndim == 1
+    if B.ndim not in (1, 2) or B.shape[0] != n:
+        raise ValueError(f"gj_solve: B must be ({n},) or ({n}, k), got shape {B.shape}")
+    dtype = jnp.result_type(A, B)
+    B2 = B[:, None] if vector else B
+    M = jnp.concatenate([A.astype(dtype), B2.astype(dtype)], axis=1)
+    if n <= UNROLL_MAX:
+        for j in range(n):
+            M = _gj_step(j, M)
+    else:
+        M = lax.fori_loop(0, n, _gj_step, M)
+    X = M[:, n:]
+    return X[:, 0] if vector else X
+
+
+def gj_inv(A: jax.Array) -> jax.Array:
+    """Inverse of a nonsingular (n, n) matrix by :func:`gj_solve` (no LAPACK)."""
+    A = jnp.asarray(A)
+    return gj_solve(A, jnp.eye(A.shape[0], dtype=A.dtype))

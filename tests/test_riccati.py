@@ -1,0 +1,508 @@
+"""Riccati, Stein/Lyapunov and Gauss-Jordan solvers against scipy / numpy / finite differences."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from mpnc_jax.linalg import (
+    gj_inv,
+    gj_solve,
+    solve_care,
+    solve_care_certified,
+    solve_dare,
+    solve_dare_certified,
+    solve_lyapunov,
+    solve_stein,
+    spectral_radius,
+)
+
+N_PER_CLASS = 60  # systems per class and size: 12 DARE + 8 CARE batches -> 1200 scipy references
+
+
+# ----------------------------------------------------------------------------- generators
+
+
+def _spd(rng, k, cond=10.0):
+    U, _ = np.linalg.qr(rng.normal(size=(k, k)))
+    d = np.exp(rng.uniform(0.0, np.log(cond), size=k))
+    return (U * d) @ U.T
+
+
+def _qr_pair(rng, n, m):
+    return _spd(rng, n), _spd(rng, m)
+
+
+def dare_system(kind, rng, n, m):
+    """One stabilizable + detectable (A, B, Q, R) of the given class (numpy)."""
+    if kind == "random":  # rho(A) in 0.8..1.3
+        A = rng.normal(size=(n, n))
+        A *= rng.uniform(0.8, 1.3) / np.max(np.abs(np.linalg.eigvals(A)))
+        B = rng.normal(size=(n, m))
+        Q, R = _qr_pair(rng, n, m)
+    elif kind == "c2d":  # continuous plant, ZOH dt = 0.01: closed-loop rho ~ 0.99
+        Ac = rng.normal(size=(n, n))
+        Bc = rng.normal(size=(n, m))
+        M = np.zeros((n + m, n + m))
+        M[:n, :n], M[:n, n:] = Ac, Bc
+        E = sl.expm(0.01 * M)
+        A, B = E[:n, :n], E[:n, n:]
+        Q, R = _qr_pair(rng, n, m)
+    elif kind == "lowrankQ":  # Q = C'C with 2 outputs
+        A = rng.normal(size=(n, n))
+        A *= rng.uniform(0.8, 1.3) / np.max(np.abs(np.linalg.eigvals(A)))
+        B = rng.normal(size=(n, m))
+        C = rng.normal(size=(min(2, n), n))
+        Q, R = C.T @ C, _spd(rng, m)
+    elif kind == "illcond":
+        # State scaling 1e+-1, cond(Q) 1e4, cond(R) 1e3 times 1e+-3: cond(P) up to
+        # ~1e7. (With scaling 1e+-2, cond(P) ~1e9 and two Newton-refined scipy
+        # references already disagree by ~1e-9, so 1e-9 is not testable there.)
+        A = rng.normal(size=(n, n))
+        A *= rng.uniform(0.8, 1.3) / np.max(np.abs(np.linalg.eigvals(A)))
+        B = rng.normal(size=(n, m))
+        Q = _spd(rng, n, cond=1e4)
+        R = _spd(rng, m, cond=1e3) * 10.0 ** rng.uniform(-3, 3)
+        T = np.diag(10.0 ** rng.uniform(-1, 1, size=n))
+        Ti = np.linalg.inv(T)
+        A, B, Q = T @ A @ Ti, T @ B, Ti.T @ Q @ Ti
+    else:
+        raise ValueError(kind)
+    return A, B, Q, R
+
+
+def care_system(kind, rng, n, m):
+    if kind == "random":
+        A = rng.normal(size=(n, n)) + rng.uniform(-1.0, 1.0) * np.eye(n)
+        B = rng.normal(size=(n, m))
+        Q, R = _qr_pair(rng, n, m)
+    elif kind == "stiff":  # eigenvalues spread 1e-2..1e2
+        V = rng.normal(size=(n, n))
+        lam = -np.sign(rng.normal(size=n)) * 10.0 ** rng.uniform(-2, 2, size=n)
+        A = V @ np.diag(lam) @ np.linalg.inv(V)
+        B = rng.normal(size=(n, m))
+        Q, R = _qr_pair(rng, n, m)
+    elif kind == "lowrankQ":
+        A = rng.normal(size=(n, n))
+        B = rng.normal(size=(n, m))
+        C = rng.normal(size=(min(2, n), n))
+        Q, R = C.T @ C, _spd(rng, m)
+    elif kind == "illcond":
+        A = rng.normal(size=(n, n))
+        B = rng.normal(size=(n, m))
+        Q = _spd(rng, n, cond=1e4)
+        R = _spd(rng, m, cond=1e3) * 10.0 ** rng.uniform(-2, 2)
+        T = np.diag(10.0 ** rng.uniform(-1, 1, size=n))
+        Ti = np.linalg.inv(T)
+        A, B, Q = T @ A @ Ti, T @ B, Ti.T @ Q @ Ti
+    else:
+        raise ValueError(kind)
+    return A, B, Q, R
+
+
+def batch(gen, kind, seed, n, m, count=N_PER_CLASS):
+    rng = np.random.default_rng(seed)
+    systems = [gen(kind, rng, n, m) for _ in range(count)]
+    return tuple(np.stack(x) for x in zip(*systems))
+
+
+_vdare = jax.jit(jax.vmap(solve_dare_certified))
+_vcare = jax.jit(jax.vmap(solve_care_certified))
+
+SIZES = [(12, 4), (5, 2), (2, 1)]
+
+
+def _scipy_dare(A, B, Q, R, newton_steps=2):
+    """scipy's DARE, then Newton-Hewer steps (scipy Stein solves) as the reference.
+
+    On the c2d class scipy's Schur solution alone has residuals up to ~1e-10
+    and differs from its own Newton-refined value by up to ~1e-9, while the
+    refined values of scipy and of SDA agree to ~1e-12: compare against the
+    refined reference so the test measures our error, not scipy's.
+    """
+    P = sl.solve_discrete_are(A, B, Q, R)
+    for _ in range(newton_steps):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        Ac = A - B @ K
+        P = sl.solve_discrete_lyapunov(Ac.T, Q + K.T @ R @ K)
+        P = 0.5 * (P + P.T)
+    return P
+
+
+def _scipy_care(A, B, Q, R, newton_steps=2):
+    """scipy's CARE, then Newton-Kleinman steps (scipy Lyapunov solves); see _scipy_dare."""
+    P = sl.solve_continuous_are(A, B, Q, R)
+    for _ in range(newton_steps):
+        K = np.linalg.solve(R, B.T @ P)
+        Ac = A - B @ K
+        P = sl.solve_continuous_lyapunov(Ac.T, -(Q + K.T @ R @ K))
+        P = 0.5 * (P + P.T)
+    return P
+
+
+def _relerr(P, Pref):
+    return np.linalg.norm(P - Pref, axis=(-2, -1)) / np.linalg.norm(Pref, axis=(-2, -1))
+
+
+def _dare_relres(A, B, Q, R, P):
+    """Normwise backward-error residual: ||res|| / sum of the terms' norms (numpy)."""
+    S = R + B.T @ P @ B
+    terms = [A.T @ P @ A, -P, -A.T @ P @ B @ np.linalg.solve(S, B.T @ P @ A), Q]
+    return np.linalg.norm(sum(terms)) / sum(np.linalg.norm(t) for t in terms)
+
+
+def _care_relres(A, B, Q, R, P):
+    terms = [A.T @ P, P @ A, -P @ B @ np.linalg.solve(R, B.T @ P), Q]
+    return np.linalg.norm(sum(terms)) / sum(np.linalg.norm(t) for t in terms)
+
+
+# ----------------------------------------------------------------------------- DARE vs scipy
+
+
+@pytest.mark.parametrize("n,m", SIZES)
+@pytest.mark.parametrize("kind", ["random", "c2d", "lowrankQ", "illcond"])
+def test_dare_matches_scipy(kind, n, m):
+    A, B, Q, R = batch(dare_system, kind, 1000 + n, n, m)
+    sol = _vdare(A, B, Q, R)
+    P = np.asarray(sol.P)
+    K = np.asarray(sol.K)
+    assert np.all(np.asarray(sol.ok)), f"{np.sum(~np.asarray(sol.ok))} not certified"
+    Pref = np.stack([_scipy_dare(*s) for s in zip(A, B, Q, R)])
+    err = _relerr(P, Pref)
+    assert err.max() <= 1e-9, f"max relative error {err.max():.3g}"
+    for i in range(len(A)):
+        # Independent residual (numpy) and closed-loop stability by eigenvalues.
+        assert _dare_relres(A[i], B[i], Q[i], R[i], P[i]) < 1e-12
+        Kref = np.linalg.solve(R[i] + B[i].T @ P[i] @ B[i], B[i].T @ P[i] @ A[i])
+        np.testing.assert_allclose(K[i], Kref, rtol=1e-8, atol=1e-10 * np.abs(Kref).max())
+        rho = np.max(np.abs(np.linalg.eigvals(A[i] - B[i] @ K[i])))
+        assert rho < 1.0
+        assert abs(float(sol.spectral_radius[i]) - rho) < 1e-8
+    assert np.all(np.asarray(sol.iterations) < 60)
+    assert np.all(np.asarray(sol.residual) < 1e-12)
+
+
+@pytest.mark.parametrize("n,m", [(12, 4), (3, 1)])
+@pytest.mark.parametrize("kind", ["random", "stiff", "lowrankQ", "illcond"])
+def test_care_matches_scipy(kind, n, m):
+    A, B, Q, R = batch(care_system, kind, 2000 + n, n, m)
+    sol = _vcare(A, B, Q, R)
+    P = np.asarray(sol.P)
+    K = np.asarray(sol.K)
+    assert np.all(np.asarray(sol.ok)), f"{np.sum(~np.asarray(sol.ok))} not certified"
+    Pref = np.stack([_scipy_care(*s) for s in zip(A, B, Q, R)])
+    err = _relerr(P, Pref)
+    assert err.max() <= 1e-9, f"max relative error {err.max():.3g}"
+    for i in range(len(A)):
+        assert _care_relres(A[i], B[i], Q[i], R[i], P[i]) < 1e-12
+        np.testing.assert_allclose(K[i], np.linalg.solve(R[i], B[i].T @ P[i]),
+                                   rtol=1e-8, atol=1e-10 * np.abs(K[i]).max())
+        assert np.max(np.linalg.eigvals(A[i] - B[i] @ K[i]).real) < 0.0
+
+
+def test_single_eager_call_matches_vmapped_batch():
+    A, B, Q, R = batch(dare_system, "c2d", 7, 12, 4, count=4)
+    bsol = _vdare(A, B, Q, R)
+    # The batched program is fused differently from the single one: agreement
+    # to round-off amplified by cond(P) (~1e-12 relative), not bit equality.
+    for i in range(4):
+        s = solve_dare_certified(A[i], B[i], Q[i], R[i])
+        np.testing.assert_allclose(s.P, bsol.P[i], rtol=1e-10, atol=0)
+        np.testing.assert_allclose(s.K, bsol.K[i], rtol=1e-10, atol=1e-12)
+        assert bool(s.ok) and int(s.iterations) == int(bsol.iterations[i])
+    A, B, Q, R = batch(care_system, "random", 8, 5, 2, count=3)
+    bsol = _vcare(A, B, Q, R)
+    for i in range(3):
+        np.testing.assert_allclose(solve_care(A[i], B[i], Q[i], R[i]), bsol.P[i], rtol=1e-10)
+
+
+def test_no_recompilation():
+    traces = []
+
+    def f(A, B, Q, R):
+        traces.append(1)
+        return solve_dare(A, B, Q, R)
+
+    jf = jax.jit(f)
+    A, B, Q, R = batch(dare_system, "random", 9, 5, 2, count=3)
+    for i in range(3):
+        jf(A[i], B[i], Q[i], R[i]).block_until_ready()
+    assert len(traces) == 1
+    assert jf._cache_size() == 1
+    # The module-level vmapped solver: same shapes, new values, no new compile.
+    before = _vdare._cache_size()
+    A, B, Q, R = batch(dare_system, "random", 10, 12, 4)
+    _vdare(A, B, Q, R)
+    assert _vdare._cache_size() == before or before == 0
+
+
+def test_float32_runs_and_is_close():
+    A, B, Q, R = batch(dare_system, "random", 11, 5, 2, count=1)
+    args = [jnp.asarray(x[0], jnp.float32) for x in (A, B, Q, R)]
+    sol = solve_dare_certified(*args)
+    assert sol.P.dtype == jnp.float32
+    assert bool(sol.ok)
+    Pref = sl.solve_discrete_are(A[0], B[0], Q[0], R[0])
+    assert _relerr(np.asarray(sol.P, np.float64), Pref) < 1e-4
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def _fd_loss_dare(A, B, Q, R, W, V):
+    P = sl.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return np.sum(W * P) + np.sum(V * K)
+
+
+def _fd_loss_care(A, B, Q, R, W, V):
+    P = sl.solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ P)
+    return np.sum(W * P) + np.sum(V * K)
+
+
+def _sym(X):
+    return 0.5 * (X + X.T)
+
+
+@pytest.mark.parametrize("eq", ["dare", "care"])
+def test_gradients_match_central_differences(eq):
+    rng = np.random.default_rng(123)
+    solve = solve_dare_certified if eq == "dare" else solve_care_certified
+    fd_loss = _fd_loss_dare if eq == "dare" else _fd_loss_care
+    gen = dare_system if eq == "dare" else care_system
+    kinds = ["random", "c2d", "lowrankQ"] if eq == "dare" else ["random", "stiff", "lowrankQ"]
+    n, m = 5, 2
+
+    def loss(A, B, Q, R, W, V):
+        s = solve(A, B, Q, R)
+        return jnp.sum(W * s.P) + jnp.sum(V * s.K)
+
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))
+    errs = []
+    for i in range(9):
+        A, B, Q, R = gen(kinds[i % 3], rng, n, m)
+        W, V = rng.normal(size=(n, n)), rng.normal(size=(m, n))
+        gA, gB, gQ, gR = (np.asarray(g) for g in grad(A, B, Q, R, W, V))
+        dA, dB = rng.normal(size=A.shape), rng.normal(size=B.shape)
+        dQ, dR = _sym(rng.normal(size=Q.shape)), _sym(rng.normal(size=R.shape))
+        h = 1e-6
+        fp = fd_loss(A + h * dA, B + h * dB, Q + h * dQ, R + h * dR, W, V)
+        fm = fd_loss(A - h * dA, B - h * dB, Q - h * dQ, R - h * dR, W, V)
+        fd = (fp - fm) / (2 * h)
+        ad = np.sum(gA * dA) + np.sum(gB * dB) + np.sum(gQ * dQ) + np.sum(gR * dR)
+        errs.append(abs(ad - fd) / max(abs(fd), 1e-8))
+    # FD with h = 1e-6 on scipy solves is accurate to ~1e-8 relative (riccati.md 3.2).
+    assert max(errs) < 1e-6, errs
+
+
+def test_gradient_of_vmapped_batch_equals_per_item():
+    A, B, Q, R = batch(dare_system, "c2d", 12, 5, 2, count=3)
+
+    def loss(A, B, Q, R):
+        return jnp.sum(solve_dare(A, B, Q, R) ** 2)
+
+    g_batch = jax.jit(jax.vmap(jax.grad(loss)))(A, B, Q, R)
+    for i in range(3):
+        np.testing.assert_allclose(jax.grad(loss)(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-10)
+
+
+# ----------------------------------------------------------------------------- degenerate cases
+
+
+def _uncontrollable(lam, n=4, m=1, seed=0):
+    rng = np.random.default_rng(seed)
+    A = np.diag(np.r_[lam, rng.uniform(-0.5, 0.5, n - 1)])
+    A[1:, 1:] += 0.1 * rng.normal(size=(n - 1, n - 1))
+    B = np.vstack([np.zeros((1, m)), rng.normal(size=(n - 1, m))])
+    return A, B, np.eye(n), np.eye(m)
+
+
+@pytest.mark.parametrize("lam", [1.2, 1.0, -1.0])
+def test_uncontrollable_unstable_or_marginal_mode_is_flagged(lam):
+    sol = solve_dare_certified(*_uncontrollable(lam))
+    assert not bool(sol.ok)
+    assert np.all(np.isnan(sol.P)) and np.all(np.isnan(sol.K))
+
+
+def test_undetectable_unstable_mode_is_flagged():
+    # Q = 0 with unstable A: SDA returns X = 0 (a non-stabilizing solution).
+    A = np.diag([1.3, 0.5, -0.2])
+    B = np.eye(3)[:, :2] + 0.1
+    sol = solve_dare_certified(A, B, np.zeros((3, 3)), np.eye(2))
+    assert not bool(sol.ok)
+    assert float(sol.spectral_radius) > 1.0
+    assert np.all(np.isnan(solve_dare(A, B, np.zeros((3, 3)), np.eye(2))))
+
+
+def test_care_uncontrollable_unstable_mode_is_flagged():
+    A = np.diag([0.7, -1.0, -2.0])
+    B = np.array([[0.0], [1.0], [1.0]])
+    sol = solve_care_certified(A, B, np.eye(3), np.eye(1))
+    assert not bool(sol.ok)
+    assert np.all(np.isnan(sol.P))
+
+
+def test_masked_failure_has_finite_zero_gradient():
+    A, B, Q, R = _uncontrollable(1.2)
+
+    def loss(A, B):
+        s = solve_dare_certified(A, B, Q, R)
+        return jnp.sum(jnp.where(s.ok, s.P, 0.0)) + jnp.sum(jnp.where(s.ok, s.K, 0.0))
+
+    gA, gB = jax.grad(loss, argnums=(0, 1))(A, B)
+    assert np.all(gA == 0) and np.all(gB == 0)
+
+
+def test_mixed_batch_flags_only_the_bad_item():
+    good = dare_system("random", np.random.default_rng(3), 4, 1)
+    bad = _uncontrollable(1.2)
+    A, B, Q, R = (np.stack([g, b]) for g, b in zip(good, bad))
+    sol = _vdare(A, B, Q, R)
+    assert list(np.asarray(sol.ok)) == [True, False]
+    np.testing.assert_allclose(sol.P[0], sl.solve_discrete_are(*good), rtol=1e-10)
+
+
+# ----------------------------------------------------------------------------- input validation
+
+
+def _good(n=3, m=2):
+    return dare_system("random", np.random.default_rng(0), n, m)
+
+
+@pytest.mark.parametrize("solver", [solve_dare, solve_care, solve_dare_certified])
+def test_value_errors(solver):
+    A, B, Q, R = _good()
+    with pytest.raises(ValueError, match="2-D"):
+        solver(A[0], B, Q, R)
+    with pytest.raises(ValueError, match="square"):
+        solver(A[:, :2], B, Q, R)
+    with pytest.raises(ValueError, match="Q must be"):
+        solver(A, B, Q[:2, :2], R)
+    with pytest.raises(ValueError, match="R must be"):
+        solver(A, B, Q, np.eye(3))
+    Qa = Q.copy()
+    Qa[0, 1] += 0.1
+    with pytest.raises(ValueError, match="symmetric"):
+        solver(A, B, Qa, R)
+    Ra = R.copy()
+    Ra[0, 1] += 0.1
+    with pytest.raises(ValueError, match="symmetric"):
+        solver(A, B, Q, Ra)
+    with pytest.raises(ValueError, match="positive definite"):
+        solver(A, B, Q, -R)
+    An = A.copy()
+    An[1, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        solver(An, B, Q, R)
+    Bi = B.copy()
+    Bi[0, 0] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        solver(A, Bi, Q, R)
+
+
+def test_validation_skipped_under_jit():
+    # Traced inputs: no ValueError; a non-PD R then simply fails the certificate or not.
+    A, B, Q, R = _good()
+    P = jax.jit(solve_dare)(A, B, Q, R)
+    np.testing.assert_allclose(P, sl.solve_discrete_are(A, B, Q, R), rtol=1e-10)
+
+
+def test_no_lapack_in_vmapped_programs():
+    """The batched-LU deadlock cannot happen if no LAPACK custom call is lowered."""
+    A, B, Q, R = batch(dare_system, "random", 1, 4, 2, count=2)
+    for fn in (jax.vmap(solve_dare_certified), jax.vmap(solve_care_certified),
+               jax.vmap(jax.grad(lambda *a: jnp.sum(solve_dare(*a)), argnums=(0, 1, 2, 3))),
+               jax.vmap(jax.grad(lambda *a: jnp.sum(solve_care(*a)), argnums=(0, 1, 2, 3)))):
+        text = jax.jit(fn).lower(A, B, Q, R).as_text()
+        assert "lapack" not in text.lower()
+        assert "custom_call" not in text
+
+
+# ----------------------------------------------------------------------------- Stein / Lyapunov
+
+
+def test_stein_and_lyapunov_match_scipy():
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        n = 6
+        A = rng.normal(size=(n, n))
+        A *= 0.97 / np.max(np.abs(np.linalg.eigvals(A)))
+        Q = rng.normal(size=(n, n))  # non-symmetric allowed
+        X = solve_stein(A, Q)
+        Xref = sl.solve_discrete_lyapunov(A, Q)
+        np.testing.assert_allclose(X, Xref, rtol=1e-10, atol=1e-11 * np.abs(Xref).max())
+        Ac = rng.normal(size=(n, n))
+        Ac -= (np.max(np.linalg.eigvals(Ac).real) + rng.uniform(0.01, 1.0)) * np.eye(n)
+        Y = solve_lyapunov(Ac, Q)
+        Yref = sl.solve_continuous_lyapunov(Ac, -Q)
+        np.testing.assert_allclose(Y, Yref, rtol=1e-9, atol=1e-10 * np.abs(Yref).max())
+
+
+def test_stein_unstable_returns_nan():
+    assert np.all(np.isnan(solve_stein(np.diag([1.1, 0.5]), np.eye(2))))
+    assert np.all(np.isnan(solve_lyapunov(np.diag([0.1, -0.5]), np.eye(2))))
+
+
+def test_stein_lyapunov_gradients_vs_fd():
+    rng = np.random.default_rng(6)
+    n = 4
+    A = rng.normal(size=(n, n))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    Ac = A - 2.0 * np.eye(n)
+    Q = rng.normal(size=(n, n))
+    W = rng.normal(size=(n, n))
+    dA, dQ = rng.normal(size=(n, n)), rng.normal(size=(n, n))
+    h = 1e-6
+    for jfn, ref, A0 in ((solve_stein, lambda a, q: sl.solve_discrete_lyapunov(a, q), A),
+                         (solve_lyapunov, lambda a, q: sl.solve_continuous_lyapunov(a, -q), Ac)):
+        gA, gQ = jax.grad(lambda a, q: jnp.sum(W * jfn(a, q)), argnums=(0, 1))(A0, Q)
+        fd = (np.sum(W * ref(A0 + h * dA, Q + h * dQ)) - np.sum(W * ref(A0 - h * dA, Q - h * dQ))) / (2 * h)
+        ad = np.sum(np.asarray(gA) * dA) + np.sum(np.asarray(gQ) * dQ)
+        assert abs(ad - fd) < 1e-6 * abs(fd)
+
+
+def test_spectral_radius_estimate():
+    rng = np.random.default_rng(7)
+    Ms = rng.normal(size=(200, 8, 8)) * rng.uniform(0.1, 2.0, size=(200, 1, 1))
+    est = np.asarray(jax.jit(jax.vmap(spectral_radius))(Ms))
+    ref = np.max(np.abs(np.linalg.eigvals(Ms)), axis=-1)
+    assert np.max(np.abs(est - ref) / ref) < 1e-9
+    J = 0.999 * np.eye(6) + np.diag(np.ones(5), 1)  # non-normal Jordan block
+    assert abs(float(spectral_radius(J)) - 0.999) < 1e-6
+    assert float(spectral_radius(np.zeros((3, 3)))) == 0.0
+
+
+# ----------------------------------------------------------------------------- Gauss-Jordan
+
+
+def test_gj_solve_matches_numpy_and_vmaps():
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(50, 12, 12))
+    B = rng.normal(size=(50, 12, 5))
+    X = jax.jit(jax.vmap(gj_solve))(A, B)
+    np.testing.assert_allclose(X, np.linalg.solve(A, B), rtol=1e-9, atol=1e-11)
+    x = gj_solve(A[0], B[0, :, 0])
+    assert x.shape == (12,)
+    np.testing.assert_allclose(x, np.linalg.solve(A[0], B[0, :, 0]), rtol=1e-10)
+    np.testing.assert_allclose(gj_inv(A[1]) @ A[1], np.eye(12), atol=1e-12)
+    # Needs pivoting: zero leading entry.
+    P = np.array([[0.0, 1.0], [1.0, 0.0]])
+    np.testing.assert_allclose(gj_solve(P, np.array([2.0, 3.0])), [3.0, 2.0])
+    # Large n takes the fori_loop path.
+    A40 = rng.normal(size=(40, 40))
+    b40 = rng.normal(size=(40, 2))
+    np.testing.assert_allclose(gj_solve(A40, b40), np.linalg.solve(A40, b40), rtol=1e-8, atol=1e-10)
+    assert not np.all(np.isfinite(gj_solve(np.zeros((2, 2)), np.ones(2))))
+    with pytest.raises(ValueError):
+        gj_solve(np.ones((2, 3)), np.ones(2))
+
+
+def test_gj_solve_gradient_vs_fd():
+    rng = np.random.default_rng(9)
+    A = rng.normal(size=(5, 5))
+    b = rng.normal(size=(5,))
+    w = rng.normal(size=(5,))
+    gA = jax.grad(lambda a: jnp.dot(w, gj_solve(a, b)))(A)
+    # Analytic: d/dA w' A^-1 b = -A^-T w (A^-1 b)'
+    np.testing.assert_allclose(gA, -np.outer(np.linalg.solve(A.T, w), np.linalg.solve(A, b)), rtol=1e-9)
