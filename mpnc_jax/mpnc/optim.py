@@ -1,0 +1,98 @@
+"""Delta-bar-delta (Jacobs 1988) as an optax ``GradientTransformation``.
+
+Per weight ``w`` with gradient ``delta(t) = dE/dw(t)``, a learning rate
+``eps`` and an exponential trace ``delta_bar``:
+
+    eps(t+1)    = eps(t) + kappa            if delta_bar(t-1) * delta(t) > 0
+                = eps(t) * (1 - phi)        if delta_bar(t-1) * delta(t) < 0
+                = eps(t)                    otherwise
+    eps(t+1)    clipped to [min_rate, max_rate]
+    w(t+1)      = w(t) - eps(t+1) * delta(t)
+    delta_bar(t) = (1 - theta) * delta(t) + theta * delta_bar(t-1)
+
+(additive increase, multiplicative decrease; ``delta_bar(-1) = 0`` so the first
+step uses the initial rate). Any other optax optimizer can be used in its place
+by the MPNC trainer; this is the one the paper used.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+class DeltaBarDeltaState(NamedTuple):
+    """Per-weight learning rates ``rates`` and gradient trace ``trace`` (same tree as params)."""
+
+    rates: optax.Updates
+    trace: optax.Updates
+
+
+def scale_by_delta_bar_delta(
+    learning_rate: float = 1e-2,
+    kappa: float = 1e-3,
+    phi: float = 0.2,
+    theta: float = 0.7,
+    min_rate: float = 1e-8,
+    max_rate: float = 1.0,
+) -> optax.GradientTransformation:
+    """Scale each gradient entry by its own delta-bar-delta rate: ``g -> eps(t+1) * g``.
+
+    Args:
+      learning_rate: initial per-weight rate ``eps(0)``.
+      kappa: additive rate increase when the gradient keeps its sign (>= 0).
+      phi: multiplicative rate decrease factor in [0, 1) when the sign flips.
+      theta: trace averaging weight in [0, 1).
+      min_rate, max_rate: bounds on every rate, ``0 <= min_rate <= max_rate``.
+
+    Returns the positive step ``eps * g``; ``delta_bar_delta`` negates it.
+    """
+    for name, v in (("learning_rate", learning_rate), ("kappa", kappa), ("min_rate", min_rate)):
+        if not float(v) >= 0.0:
+            raise ValueError(f"delta-bar-delta: {name} must be >= 0, got {v}")
+    if not 0.0 <= float(phi) < 1.0:
+        raise ValueError(f"delta-bar-delta: phi must lie in [0, 1), got {phi}")
+    if not 0.0 <= float(theta) < 1.0:
+        raise ValueError(f"delta-bar-delta: theta must lie in [0, 1), got {theta}")
+    if not float(min_rate) <= float(max_rate):
+        raise ValueError(f"delta-bar-delta: min_rate {min_rate} > max_rate {max_rate}")
+
+    def init_fn(params):
+        rates = jax.tree.map(lambda p: jnp.full_like(p, learning_rate), params)
+        trace = jax.tree.map(jnp.zeros_like, params)
+        return DeltaBarDeltaState(rates, trace)
+
+    def update_fn(updates, state, params=None):
+        del params
+
+        def new_rate(eps, bar, g):
+            agree = bar * g
+            eps = jnp.where(agree > 0, eps + kappa, jnp.where(agree < 0, eps * (1.0 - phi), eps))
+            return jnp.clip(eps, min_rate, max_rate)
+
+        rates = jax.tree.map(new_rate, state.rates, state.trace, updates)
+        steps = jax.tree.map(lambda eps, g: eps * g, rates, updates)
+        trace = jax.tree.map(lambda g, bar: (1.0 - theta) * g + theta * bar, updates, state.trace)
+        return steps, DeltaBarDeltaState(rates, trace)
+
+    return optax.GradientTransformation(init_fn, update_fn)
+
+
+def delta_bar_delta(
+    learning_rate: float = 1e-2,
+    kappa: float = 1e-3,
+    phi: float = 0.2,
+    theta: float = 0.7,
+    min_rate: float = 1e-8,
+    max_rate: float = 1.0,
+) -> optax.GradientTransformation:
+    """Delta-bar-delta descent: updates ``-eps(t+1) * g`` (see the module docstring).
+
+    The state is ``(DeltaBarDeltaState, optax.ScaleState)`` (an ``optax.chain``).
+    """
+    return optax.chain(
+        scale_by_delta_bar_delta(learning_rate, kappa, phi, theta, min_rate, max_rate),
+        optax.scale(-1.0),
+    )
