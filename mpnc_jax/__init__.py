@@ -11,6 +11,41 @@ the test-suite do this themselves.
 
 __version__ = "0.1.0"
 
+from mpnc_jax.control import SDRE, SDREGain, auto_sdc, auto_sdc_joint, dlqr, lqr, sdre_gain
+from mpnc_jax.linalg import (
+    RiccatiSolution,
+    discretize,
+    expm,
+    gj_solve,
+    solve_care,
+    solve_care_certified,
+    solve_dare,
+    solve_dare_certified,
+    solve_lyapunov,
+    solve_stein,
+)
+
+__all__ = [
+    "RiccatiSolution",
+    "SDRE",
+    "SDREGain",
+    "auto_sdc",
+    "auto_sdc_joint",
+    "discretize",
+    "dlqr",
+    "enable_x64",
+    "expm",
+    "gj_solve",
+    "lqr",
+    "sdre_gain",
+    "solve_care",
+    "solve_care_certified",
+    "solve_dare",
+    "solve_dare_certified",
+    "solve_lyapunov",
+    "solve_stein",
+]
+
 
 def enable_x64(enable: bool = True) -> None:
     """Turn on JAX float64 (``jax_enable_x64``). Needed for Riccati, trim, linearization."""

@@ -1,0 +1,85 @@
+"""LAPACK-free expm and zero-order hold against scipy."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+from scipy.signal import cont2discrete
+
+from mpnc_jax import discretize, expm
+
+_vexpm = jax.jit(jax.vmap(expm))
+
+
+def test_expm_matches_scipy_over_norms():
+    rng = np.random.default_rng(0)
+    scales = 10.0 ** np.linspace(-6, 1.5, 40)  # 0 .. ~5 squarings; exp stays finite
+    Ms = rng.normal(size=(40, 6, 6)) * scales[:, None, None]
+    E = np.asarray(_vexpm(Ms))
+    for M, e in zip(Ms, E):
+        ref = sl.expm(M)
+        # Relative to the norm of exp(M): rounding in the squarings grows with ||M||.
+        assert np.linalg.norm(e - ref) <= 1e-12 * np.linalg.norm(ref) * max(1.0, np.linalg.norm(M, 1))
+
+
+def test_expm_special_cases():
+    np.testing.assert_allclose(expm(np.zeros((3, 3))), np.eye(3), atol=0)
+    N = np.diag([1.0, 1.0], 1)  # nilpotent
+    np.testing.assert_allclose(expm(N), np.eye(3) + N + N @ N / 2, atol=1e-15)
+    rot = np.array([[0.0, -np.pi], [np.pi, 0.0]])
+    np.testing.assert_allclose(expm(rot), -np.eye(2), atol=1e-14)
+    assert np.all(np.isnan(expm(np.eye(2) * 1e8, max_squarings=4)))
+    with pytest.raises(ValueError):
+        expm(np.ones((2, 3)))
+
+
+def test_discretize_matches_cont2discrete():
+    rng = np.random.default_rng(1)
+    for n, m, dt in [(4, 2, 0.01), (12, 4, 0.097), (3, 1, 1.0)]:
+        A = rng.normal(size=(n, n))
+        B = rng.normal(size=(n, m))
+        Phi, Gamma = discretize(A, B, dt)
+        Pr, Gr, *_ = cont2discrete((A, B, np.eye(n), np.zeros((n, m))), dt, method="zoh")
+        np.testing.assert_allclose(Phi, Pr, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(Gamma, Gr, rtol=1e-12, atol=1e-14)
+
+
+def test_discretize_gradient_vs_fd():
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(3, 3))
+    B = rng.normal(size=(3, 1))
+    W1, W2 = rng.normal(size=(3, 3)), rng.normal(size=(3, 1))
+
+    def loss(A, B, dt):
+        Phi, Gamma = discretize(A, B, dt)
+        return jnp.sum(W1 * Phi) + jnp.sum(W2 * Gamma)
+
+    def ref(A, B, dt):
+        M = np.zeros((4, 4))
+        M[:3, :3], M[:3, 3:] = A, B
+        E = sl.expm(M * dt)
+        return np.sum(W1 * E[:3, :3]) + np.sum(W2 * E[:3, 3:])
+
+    gA, gB, gdt = jax.grad(loss, argnums=(0, 1, 2))(A, B, 0.3)
+    dA, dB, ddt = rng.normal(size=A.shape), rng.normal(size=B.shape), 0.7
+    h = 1e-6
+    fd = (ref(A + h * dA, B + h * dB, 0.3 + h * ddt) - ref(A - h * dA, B - h * dB, 0.3 - h * ddt)) / (2 * h)
+    ad = np.sum(np.asarray(gA) * dA) + np.sum(np.asarray(gB) * dB) + float(gdt) * ddt
+    assert abs(ad - fd) < 1e-7 * max(1.0, abs(fd))
+
+
+def test_discretize_vmaps_and_validates():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(5, 3, 3))
+    B = rng.normal(size=(5, 3, 2))
+    Phi, Gamma = jax.vmap(discretize, in_axes=(0, 0, None))(A, B, 0.1)
+    for i in range(5):
+        p, g = discretize(A[i], B[i], 0.1)
+        np.testing.assert_allclose(Phi[i], p, rtol=1e-13)
+        np.testing.assert_allclose(Gamma[i], g, rtol=1e-13, atol=1e-16)
+    with pytest.raises(ValueError, match="dt"):
+        discretize(A[0], B[0], -0.1)
+    with pytest.raises(ValueError, match="B"):
+        discretize(A[0], B[0].T, 0.1)
+    text = jax.jit(jax.vmap(discretize, in_axes=(0, 0, None))).lower(A, B, 0.1).as_text()
+    assert "lapack" not in text.lower()
