@@ -1,0 +1,52 @@
+"""Benchmark dispatcher: ``python -m benchmarks <name> [--quick] [--out DIR]``.
+
+Each benchmark is a module with ``run(quick: bool) -> dict`` returning
+``{"rows": [...], "columns": [...], "notes": [...]}``; the dispatcher adds the
+machine info, prints a markdown table and, with ``--out``, writes JSON + CSV.
+Register new benchmarks in ``REGISTRY`` (name -> module path).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+REGISTRY: dict[str, str] = {
+    "riccati": "benchmarks.riccati",
+}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    parser.add_argument("name", choices=sorted(REGISTRY), help="benchmark to run")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    parser.add_argument("--out", default=None, help="directory for <name>.json and <name>.csv")
+    args = parser.parse_args(argv)
+
+    import mpnc_jax
+
+    mpnc_jax.enable_x64()
+    from benchmarks import _common
+
+    module = importlib.import_module(REGISTRY[args.name])
+    report = module.run(quick=args.quick)
+    report["benchmark"] = args.name
+    report["quick"] = args.quick
+    report["machine"] = _common.machine_info()
+    report["peak_rss_mb"] = _common.peak_rss_mb()
+    m = report["machine"]
+    print(f"# {args.name}{' (quick)' if args.quick else ''}: {m['cpu']}, {m['cores']} cores, "
+          f"jax {m['jax']} ({m['backend']}), scipy {m['scipy']}, {m['date_utc']}")
+    print()
+    print(_common.markdown_table(report["rows"], report["columns"]))
+    for note in report.get("notes", []):
+        print(f"- {note}")
+    print(f"- peak RSS {report['peak_rss_mb']:.0f} MiB")
+    if args.out:
+        for p in _common.write_results(args.out, args.name, report):
+            print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

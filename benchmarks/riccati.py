@@ -1,0 +1,142 @@
+"""Riccati benchmark: pure-JAX SDA DARE / SDA-C CARE against scipy, same process.
+
+Systems: the "c2d" class of ``shared/reference/riccati.md`` (random continuous
+plant, zero-order hold at dt = 0.01, closed-loop spectral radius ~0.99, the
+realistic SDRE case), n = 12, m = 4, random SPD Q and R. Measured:
+
+* scipy ``solve_discrete_are`` / ``solve_continuous_are`` per call (a Python loop);
+* ``jax.jit(solve_dare)`` single solve;
+* ``jax.jit(jax.vmap(solve_dare))`` over a batch (per-solve time = batch time / N);
+* ``jax.jit(jax.value_and_grad(loss))`` with ``loss = <W, P>``, gradients w.r.t.
+  A, B, Q, R, single and batched.
+
+Goals (issue 2): single jitted solve no slower than scipy's; vmapped batch >= 10x
+scipy's per-solve throughput; value-and-grad <= 3x the solve alone.
+"""
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sl
+
+from benchmarks._common import time_fn
+from mpnc_jax import solve_care, solve_dare, solve_dare_certified
+
+
+def _spd(rng, k):
+    U, _ = np.linalg.qr(rng.normal(size=(k, k)))
+    return (U * np.exp(rng.uniform(0.0, np.log(10.0), size=k))) @ U.T
+
+
+def c2d_systems(count: int, n: int, m: int, seed: int = 0, dt: float = 0.01):
+    """``count`` c2d-class (A, B, Q, R) stacked as numpy arrays; also the continuous (Ac, Bc)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        Ac = rng.normal(size=(n, n))
+        Bc = rng.normal(size=(n, m))
+        M = np.zeros((n + m, n + m))
+        M[:n, :n], M[:n, n:] = Ac, Bc
+        E = sl.expm(dt * M)
+        out.append((E[:n, :n], E[:n, n:], _spd(rng, n), _spd(rng, m), Ac - 2.0 * np.eye(n), Bc))
+    return tuple(np.stack(x) for x in zip(*out))
+
+
+def _scipy_loop(fn, systems, k):
+    times = []
+    for i in range(k):
+        t0 = time.perf_counter()
+        fn(*(s[i] for s in systems))
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def run(quick: bool = False) -> dict:
+    n, m = (4, 2) if quick else (12, 4)
+    batch = 16 if quick else 1000
+    n_scipy = 10 if quick else 200
+    repeats = 3 if quick else 7
+    number = 2 if quick else 20
+
+    A, B, Q, R, Ac, Bc = c2d_systems(batch, n, m)
+    W = np.random.default_rng(1).normal(size=(batch, n, n))
+    jA, jB, jQ, jR, jAc, jBc, jW = map(jnp.asarray, (A, B, Q, R, Ac, Bc, W))
+
+    # ---- scipy, per call, same process
+    sd = np.median(_scipy_loop(sl.solve_discrete_are, (A, B, Q, R), n_scipy))
+    sc = np.median(_scipy_loop(sl.solve_continuous_are, (Ac, Bc, Q, R), n_scipy))
+
+    # ---- JAX
+    def loss_d(A, B, Q, R, W):
+        return jnp.sum(W * solve_dare(A, B, Q, R))
+
+    vg = jax.value_and_grad(loss_d, argnums=(0, 1, 2, 3))
+    single = jax.jit(solve_dare)
+    single_c = jax.jit(solve_care)
+    batched = jax.jit(jax.vmap(solve_dare))
+    batched_c = jax.jit(jax.vmap(solve_care))
+    vg_single = jax.jit(vg)
+    vg_batched = jax.jit(jax.vmap(vg))
+
+    args1 = (jA[0], jB[0], jQ[0], jR[0])
+    t_single = time_fn(single, *args1, repeats=repeats, number=number)
+    t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
+    t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
+    t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)
+    t_vg1 = time_fn(vg_single, *args1, jW[0], repeats=repeats, number=number)
+    t_vgb = time_fn(vg_batched, jA, jB, jQ, jR, jW, repeats=repeats)
+
+    # ---- accuracy / certificate on the batch
+    sol = jax.jit(jax.vmap(solve_dare_certified))(jA, jB, jQ, jR)
+    k_ref = min(batch, 50)
+    Pref = np.stack([sl.solve_discrete_are(A[i], B[i], Q[i], R[i]) for i in range(k_ref)])
+    err = np.linalg.norm(np.asarray(sol.P[:k_ref]) - Pref, axis=(1, 2)) / np.linalg.norm(Pref, axis=(1, 2))
+
+    ms = 1e3
+    per_b = t_batch["median_s"] / batch
+    per_bc = t_batch_c["median_s"] / batch
+    per_vgb = t_vgb["median_s"] / batch
+    rows = [
+        {"task": "DARE single: scipy per call", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": sd * ms, "compile_s": 0.0, "ratio": 1.0, "goal": "reference", "met": ""},
+        {"task": "DARE single: jax.jit(solve_dare)", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": t_single["median_s"] * ms, "p95_ms": t_single["p95_s"] * ms,
+         "compile_s": t_single["first_s"], "ratio": t_single["median_s"] / sd,
+         "goal": "jax/scipy <= 1", "met": t_single["median_s"] <= sd},
+        {"task": "DARE batch: jit(vmap(solve_dare))", "n": n, "m": m, "batch": batch,
+         "per_solve_ms": per_b * ms, "p95_ms": t_batch["p95_s"] / batch * ms,
+         "compile_s": t_batch["first_s"], "ratio": sd / per_b,
+         "goal": "scipy/jax >= 10", "met": sd / per_b >= 10},
+        {"task": "DARE value_and_grad single", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": t_vg1["median_s"] * ms, "p95_ms": t_vg1["p95_s"] * ms,
+         "compile_s": t_vg1["first_s"], "ratio": t_vg1["median_s"] / t_single["median_s"],
+         "goal": "vg/solve <= 3", "met": t_vg1["median_s"] <= 3 * t_single["median_s"]},
+        {"task": "DARE value_and_grad batch", "n": n, "m": m, "batch": batch,
+         "per_solve_ms": per_vgb * ms, "p95_ms": t_vgb["p95_s"] / batch * ms,
+         "compile_s": t_vgb["first_s"], "ratio": per_vgb / per_b,
+         "goal": "vg/solve <= 3", "met": per_vgb <= 3 * per_b},
+        {"task": "CARE single: scipy per call", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": sc * ms, "compile_s": 0.0, "ratio": 1.0, "goal": "reference", "met": ""},
+        {"task": "CARE single: jax.jit(solve_care)", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": t_single_c["median_s"] * ms, "p95_ms": t_single_c["p95_s"] * ms,
+         "compile_s": t_single_c["first_s"], "ratio": t_single_c["median_s"] / sc,
+         "goal": "jax/scipy <= 1", "met": t_single_c["median_s"] <= sc},
+        {"task": "CARE batch: jit(vmap(solve_care))", "n": n, "m": m, "batch": batch,
+         "per_solve_ms": per_bc * ms, "p95_ms": t_batch_c["p95_s"] / batch * ms,
+         "compile_s": t_batch_c["first_s"], "ratio": sc / per_bc,
+         "goal": "scipy/jax >= 10", "met": sc / per_bc >= 10},
+    ]
+    notes = [
+        f"DARE batch certified: {int(np.sum(np.asarray(sol.ok)))}/{batch}; SDA iterations "
+        f"median {int(np.median(np.asarray(sol.iterations)))}, max {int(np.max(np.asarray(sol.iterations)))}; "
+        f"max ||P - P_scipy||/||P_scipy|| over {k_ref}: {err.max():.2e}",
+        "ratio column: single rows jax/scipy time; batch rows scipy per-call / jax per-solve "
+        "(throughput gain); value_and_grad rows vg time / solve time.",
+        f"scipy: median of {n_scipy} calls; jax: median of {repeats} samples "
+        f"({number} calls each for single rows); first (compiling) call excluded.",
+    ]
+    columns = ["task", "n", "m", "batch", "per_solve_ms", "p95_ms", "compile_s", "ratio", "goal", "met"]
+    return {"rows": rows, "columns": columns, "notes": notes}
