@@ -263,7 +263,7 @@ def test_level1_gradient_equals_hand_written_adjoint_recursion(setup):
     plant = setup[0]
     assert np.any(np.abs(np.asarray(jax.vmap(plant.u_over)(aux.u))) > 0), "saturation not exercised"
     g_ref = _reference_level1_gradient(setup)
-    np.testing.assert_allclose(np.asarray(g), g_ref, rtol=1e-7, atol=1e-9 * np.abs(g_ref).max())
+    np.testing.assert_allclose(np.asarray(g), g_ref, rtol=1e-9, atol=1e-11 * np.abs(g_ref).max())
 
 
 # --------------------------------------------------------------------------- levels 2-4
@@ -309,9 +309,7 @@ def test_level4_reuses_overlap_of_previous_horizon(setup, level1):
     """
     plant, task, policy, params, cfg = setup
     U = 2
-    s_prev = S0
-    # the state U steps before S0 under the same law is not known; instead start the
-    # previous horizon at a state s_m and take its step-U state as the new start.
+    # the previous horizon starts at s_m (sample 3); its step-U state is the new start (sample 5)
     s_m = jnp.array([0.3, 0.1, 0.5, -0.2, 0.0])
     cfgU = MPNCConfig(hidden=8, horizon=U, update=U, epochs=1, alpha=cfg.alpha)
     _, auxU, _ = _cost_and_grad(setup, SDCJacobian().first, _empty(cfgU), s0=s_m, k0=3, cfg=cfgU)
@@ -334,7 +332,6 @@ def test_level4_reuses_overlap_of_previous_horizon(setup, level1):
     # a cache from a later horizon (negative shift) or a jump beyond N is never reused
     assert not np.any(np.asarray(strat.begin_horizon(prev_cache, 1).valid))
     assert not np.any(np.asarray(strat.begin_horizon(prev_cache, 3 + N).valid))
-    del s_prev
 
 
 def test_level3_later_epochs_solve_no_riccati(setup, level1, monkeypatch):

@@ -14,7 +14,7 @@ import pytest
 import scipy.linalg
 
 from mpnc_jax.mpnc import (
-    Exact, FrozenPhiK, MPNCConfig, MPNCController, ReuseOverlap, SDCJacobian, delta_bar_delta,
+    FrozenPhiK, MPNCConfig, MPNCController, ReuseOverlap, SDCJacobian, delta_bar_delta,
     init_train_state, make_update, stage_cost,
 )
 from mpnc_jax.control.sdre import SDRE
@@ -159,12 +159,15 @@ def test_weights_carry_over_and_alpha_zero_is_sdre(l3_flight):
     assert np.linalg.norm(np.asarray(info["u_net"])) > 0     # trained weights are non-trivial
 
 
-@pytest.mark.parametrize("strategy", [Exact(), SDCJacobian(), ReuseOverlap()], ids=["exact", "L1", "L4"])
-def test_other_levels_train(strategy):
-    """One update at each remaining level: finite, and the epochs lower the horizon cost."""
+# The accurate level shares the single-scan training path with level 1 (first rule ==
+# later rule); its gradient is checked against finite differences in test_mpnc_jacobians.py,
+# so it is left out here to save its ~10 s compile.
+@pytest.mark.parametrize("strategy, opt", [(SDCJacobian(), optax.adam(1e-2)), (ReuseOverlap(), delta_bar_delta(1e-2))],
+                         ids=["L1-adam", "L4-dbd"])
+def test_other_levels_train(strategy, opt):
+    """One update at levels 1 and 4 (any optax optimizer): finite, epochs lower the horizon cost."""
     plant, task = make_plant(), WavyTask()
     cfg = MPNCConfig(hidden=8, horizon=6, update=2, epochs=4, alpha=0.7)
-    opt = delta_bar_delta(1e-2)
     policy = MPNCController.create(plant, WEIGHTS, cfg).policy
     update = make_update(policy, WEIGHTS, SDRE(WEIGHTS.Q, WEIGHTS.R), cfg, strategy, opt)
     state = init_train_state(policy, opt, plant, cfg, jax.random.PRNGKey(1))

@@ -14,7 +14,7 @@
 """
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -49,17 +49,24 @@ def helicopter_features(x: jax.Array, e: jax.Array) -> jax.Array:
 
 
 class MLP(nn.Module):
-    """``z (n_f,) -> (n_out,)``: Dense(hidden) - tanh - Dense(n_out); output layer scaled by ``init_scale``."""
+    """``z (n_f,) -> (n_out,)``: Dense(hidden) - tanh - Dense(n_out); output layer scaled by ``init_scale``.
+
+    ``param_dtype``: parameter dtype (:meth:`Policy.create` uses JAX's default float,
+    float64 when x64 is enabled).
+    """
 
     hidden: int
     n_out: int
     init_scale: float = 1e-3
+    param_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, z: jax.Array) -> jax.Array:
-        h = jnp.tanh(nn.Dense(self.hidden, name="hidden")(z))
+        dt = self.param_dtype
+        h = jnp.tanh(nn.Dense(self.hidden, param_dtype=dt, dtype=dt, name="hidden")(z))
         out_init = nn.initializers.variance_scaling(self.init_scale ** 2, "fan_in", "truncated_normal")
-        return nn.Dense(self.n_out, kernel_init=out_init, bias_init=nn.initializers.zeros, name="out")(h)
+        return nn.Dense(self.n_out, kernel_init=out_init, bias_init=nn.initializers.zeros,
+                        param_dtype=dt, dtype=dt, name="out")(h)
 
 
 class Policy(struct.PyTreeNode):
@@ -83,7 +90,8 @@ class Policy(struct.PyTreeNode):
         """Build a policy with ``hidden`` tanh units and ``n_u`` outputs."""
         if int(hidden) < 1 or int(n_u) < 1:
             raise ValueError(f"Policy: hidden and n_u must be >= 1, got hidden={hidden}, n_u={n_u}")
-        return cls(MLP(int(hidden), int(n_u), float(init_scale)), features,
+        dtype = jnp.zeros(()).dtype          # float64 under x64, else float32
+        return cls(MLP(int(hidden), int(n_u), float(init_scale), dtype), features,
                    jnp.asarray(z_scale), jnp.asarray(u_scale))
 
     def init(self, key: jax.Array, n_x: int):
