@@ -55,11 +55,12 @@ def _scipy_loop(fn, systems, k):
 
 
 def run(quick: bool = False) -> dict:
-    n, m = (4, 2) if quick else (12, 4)
-    batch = 16 if quick else 1000
-    n_scipy = 10 if quick else 200
-    repeats = 3 if quick else 7
-    number = 2 if quick else 20
+    # quick: tiny n keeps the unrolled Gauss-Jordan (and so the compiles) small.
+    n, m = (2, 1) if quick else (12, 4)
+    batch = 8 if quick else 1000
+    n_scipy = 5 if quick else 200
+    repeats = 2 if quick else 7
+    number = 1 if quick else 20
 
     A, B, Q, R, Ac, Bc = c2d_systems(batch, n, m)
     W = np.random.default_rng(1).normal(size=(batch, n, n))

@@ -21,5 +21,5 @@ def test_riccati_benchmark_quick(tmp_path):
     assert report["machine"]["jax"] and report["rows"]
     tasks = {r["task"] for r in report["rows"]}
     assert "DARE batch: jit(vmap(solve_dare))" in tasks
-    assert "certified: 16/16" in report["notes"][0]
+    assert "certified: 8/8" in report["notes"][0]
     assert (tmp_path / "riccati.csv").read_text().startswith("task,")

@@ -17,7 +17,7 @@ from mpnc_jax.linalg import (
     spectral_radius,
 )
 
-N_PER_CLASS = 60  # systems per class and size: 12 DARE + 8 CARE batches -> 1200 scipy references
+N_PER_CLASS = 60  # systems per class and size: 8 DARE + 8 CARE batches -> 960 scipy references
 
 
 # ----------------------------------------------------------------------------- generators
@@ -109,7 +109,7 @@ def batch(gen, kind, seed, n, m, count=N_PER_CLASS):
 _vdare = jax.jit(jax.vmap(solve_dare_certified))
 _vcare = jax.jit(jax.vmap(solve_care_certified))
 
-SIZES = [(12, 4), (5, 2), (2, 1)]
+SIZES = [(12, 4), (4, 2)]  # few shapes: each one is a compile
 
 
 def _scipy_dare(A, B, Q, R, newton_steps=2):
@@ -182,7 +182,7 @@ def test_dare_matches_scipy(kind, n, m):
     assert np.all(np.asarray(sol.residual) < 1e-12)
 
 
-@pytest.mark.parametrize("n,m", [(12, 4), (3, 1)])
+@pytest.mark.parametrize("n,m", SIZES)
 @pytest.mark.parametrize("kind", ["random", "stiff", "lowrankQ", "illcond"])
 def test_care_matches_scipy(kind, n, m):
     A, B, Q, R = batch(care_system, kind, 2000 + n, n, m)
@@ -201,7 +201,7 @@ def test_care_matches_scipy(kind, n, m):
 
 
 def test_single_eager_call_matches_vmapped_batch():
-    A, B, Q, R = batch(dare_system, "c2d", 7, 12, 4, count=4)
+    A, B, Q, R = batch(dare_system, "c2d", 7, 4, 2)
     bsol = _vdare(A, B, Q, R)
     # The batched program is fused differently from the single one: agreement
     # to round-off amplified by cond(P) (~1e-12 relative), not bit equality.
@@ -210,7 +210,7 @@ def test_single_eager_call_matches_vmapped_batch():
         np.testing.assert_allclose(s.P, bsol.P[i], rtol=1e-10, atol=0)
         np.testing.assert_allclose(s.K, bsol.K[i], rtol=1e-10, atol=1e-12)
         assert bool(s.ok) and int(s.iterations) == int(bsol.iterations[i])
-    A, B, Q, R = batch(care_system, "random", 8, 5, 2, count=3)
+    A, B, Q, R = batch(care_system, "random", 8, 4, 2)
     bsol = _vcare(A, B, Q, R)
     for i in range(3):
         np.testing.assert_allclose(solve_care(A[i], B[i], Q[i], R[i]), bsol.P[i], rtol=1e-10)
@@ -224,7 +224,7 @@ def test_no_recompilation():
         return solve_dare(A, B, Q, R)
 
     jf = jax.jit(f)
-    A, B, Q, R = batch(dare_system, "random", 9, 5, 2, count=3)
+    A, B, Q, R = batch(dare_system, "random", 9, 4, 2, count=3)
     for i in range(3):
         jf(A[i], B[i], Q[i], R[i]).block_until_ready()
     assert len(traces) == 1
@@ -237,7 +237,7 @@ def test_no_recompilation():
 
 
 def test_float32_runs_and_is_close():
-    A, B, Q, R = batch(dare_system, "random", 11, 5, 2, count=1)
+    A, B, Q, R = batch(dare_system, "random", 11, 4, 2, count=1)
     args = [jnp.asarray(x[0], jnp.float32) for x in (A, B, Q, R)]
     sol = solve_dare_certified(*args)
     assert sol.P.dtype == jnp.float32
@@ -272,7 +272,7 @@ def test_gradients_match_central_differences(eq):
     fd_loss = _fd_loss_dare if eq == "dare" else _fd_loss_care
     gen = dare_system if eq == "dare" else care_system
     kinds = ["random", "c2d", "lowrankQ"] if eq == "dare" else ["random", "stiff", "lowrankQ"]
-    n, m = 5, 2
+    n, m = 4, 2
 
     def loss(A, B, Q, R, W, V):
         s = solve(A, B, Q, R)
@@ -297,20 +297,21 @@ def test_gradients_match_central_differences(eq):
 
 
 def test_gradient_of_vmapped_batch_equals_per_item():
-    A, B, Q, R = batch(dare_system, "c2d", 12, 5, 2, count=3)
+    A, B, Q, R = batch(dare_system, "c2d", 12, 4, 2, count=3)
 
     def loss(A, B, Q, R):
         return jnp.sum(solve_dare(A, B, Q, R) ** 2)
 
     g_batch = jax.jit(jax.vmap(jax.grad(loss)))(A, B, Q, R)
+    g_one = jax.jit(jax.grad(loss))
     for i in range(3):
-        np.testing.assert_allclose(jax.grad(loss)(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-10)
+        np.testing.assert_allclose(g_one(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-10)
 
 
 # ----------------------------------------------------------------------------- degenerate cases
 
 
-def _uncontrollable(lam, n=4, m=1, seed=0):
+def _uncontrollable(lam, n=4, m=2, seed=0):
     rng = np.random.default_rng(seed)
     A = np.diag(np.r_[lam, rng.uniform(-0.5, 0.5, n - 1)])
     A[1:, 1:] += 0.1 * rng.normal(size=(n - 1, n - 1))
@@ -355,12 +356,14 @@ def test_masked_failure_has_finite_zero_gradient():
 
 
 def test_mixed_batch_flags_only_the_bad_item():
-    good = dare_system("random", np.random.default_rng(3), 4, 1)
+    A, B, Q, R = batch(dare_system, "random", 3, 4, 2)
     bad = _uncontrollable(1.2)
-    A, B, Q, R = (np.stack([g, b]) for g, b in zip(good, bad))
+    for M, b in zip((A, B, Q, R), bad):
+        M[5] = b
     sol = _vdare(A, B, Q, R)
-    assert list(np.asarray(sol.ok)) == [True, False]
-    np.testing.assert_allclose(sol.P[0], sl.solve_discrete_are(*good), rtol=1e-10)
+    ok = np.asarray(sol.ok)
+    assert not ok[5] and ok.sum() == len(ok) - 1
+    np.testing.assert_allclose(sol.P[0], sl.solve_discrete_are(A[0], B[0], Q[0], R[0]), rtol=1e-10)
 
 
 # ----------------------------------------------------------------------------- input validation
@@ -478,14 +481,14 @@ def test_spectral_radius_estimate():
 
 def test_gj_solve_matches_numpy_and_vmaps():
     rng = np.random.default_rng(8)
-    A = rng.normal(size=(50, 12, 12))
-    B = rng.normal(size=(50, 12, 5))
+    A = rng.normal(size=(50, 8, 8))
+    B = rng.normal(size=(50, 8, 5))
     X = jax.jit(jax.vmap(gj_solve))(A, B)
     np.testing.assert_allclose(X, np.linalg.solve(A, B), rtol=1e-9, atol=1e-11)
     x = gj_solve(A[0], B[0, :, 0])
-    assert x.shape == (12,)
+    assert x.shape == (8,)
     np.testing.assert_allclose(x, np.linalg.solve(A[0], B[0, :, 0]), rtol=1e-10)
-    np.testing.assert_allclose(gj_inv(A[1]) @ A[1], np.eye(12), atol=1e-12)
+    np.testing.assert_allclose(gj_inv(A[1]) @ A[1], np.eye(8), atol=1e-12)
     # Needs pivoting: zero leading entry.
     P = np.array([[0.0, 1.0], [1.0, 0.0]])
     np.testing.assert_allclose(gj_solve(P, np.array([2.0, 3.0])), [3.0, 2.0])

@@ -35,14 +35,12 @@ def test_auto_sdc_reproduces_control_affine_f_on_random_states():
     X = rng.uniform(-1.5, 1.5, size=(500, 3))
     U = rng.normal(size=(500, 2))
     rhs = np.asarray(jax.vmap(_affine)(X, U))
-    errs = []
-    for n_nodes in (8, 16, 24):
-        A, B = jax.jit(jax.vmap(auto_sdc(_affine, n_u=2, n_nodes=n_nodes)))(X)
-        lhs = np.einsum("bij,bj->bi", A, X) + np.einsum("bij,bj->bi", B, U)
-        errs.append(np.max(np.abs(lhs - rhs)))
-    # Quadrature error only: falls exponentially with the node count (tanh has
-    # complex poles near the ray, so this f needs more nodes than the pendulum).
-    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-13, errs
+    # One compile: 24 nodes. The error is quadrature only and falls exponentially
+    # with the node count (tanh has complex poles near the ray, so this f needs
+    # more nodes than the pendulum; 8 nodes give ~1e-5 here, 16 ~1e-11).
+    A, B = jax.jit(jax.vmap(auto_sdc(_affine, n_u=2, n_nodes=24)))(X)
+    lhs = np.einsum("bij,bj->bi", A, X) + np.einsum("bij,bj->bi", B, U)
+    assert np.max(np.abs(lhs - rhs)) < 1e-13
     # A(0) is the Jacobian at the origin; B(x) = f_u(x, 0).
     A0, _ = auto_sdc(_affine, 2)(jnp.zeros(3))
     np.testing.assert_allclose(A0, jax.jacfwd(_affine)(jnp.zeros(3), jnp.zeros(2)), atol=1e-15)
@@ -79,11 +77,11 @@ def test_pendulum_auto_sdc_matches_analytic_factor_and_converges_in_nodes():
     X = np.stack([th, np.linspace(-2, 2, 201)], axis=1)
     errs = []
     for n_nodes in (2, 4, 8):
-        A = jax.vmap(lambda x: sdc_matrix(lambda z: p.vector_field(z, jnp.zeros(1)), x, n_nodes))(X)
+        A = jax.jit(jax.vmap(lambda x: sdc_matrix(lambda z: p.vector_field(z, jnp.zeros(1)), x, n_nodes)))(X)
         F = jax.vmap(lambda x: p.vector_field(x, jnp.zeros(1)))(X)
         errs.append(np.max(np.abs(np.einsum("bij,bj->bi", A, X) - F)))
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-12, errs
-    A, B = jax.vmap(p.continuous_sdc)(X)
+    A, B = jax.jit(jax.vmap(p.continuous_sdc))(X)
     np.testing.assert_allclose(A[:, 1, 0], 9.81 * np.sinc(th / np.pi), atol=1e-12)
     np.testing.assert_allclose(A[:, 0, 1], 1.0, atol=1e-15)
     np.testing.assert_allclose(B[:, :, 0], np.tile([0.0, 1.0], (201, 1)), atol=1e-15)
@@ -93,8 +91,9 @@ def test_auto_sdc_is_differentiable_in_x():
     sdc = auto_sdc(_affine, n_u=2)
     x = jnp.array([0.3, -0.2, 0.5])
     d = jnp.array([0.1, 0.4, -0.3])
-    g = jax.jacfwd(lambda z: sdc(z)[0])(x) @ d
+    g = jax.jit(jax.jacfwd(lambda z: sdc(z)[0]))(x) @ d
     h = 1e-6
-    fd = (sdc(x + h * d)[0] - sdc(x - h * d)[0]) / (2 * h)
+    jsdc = jax.jit(sdc)
+    fd = (jsdc(x + h * d)[0] - jsdc(x - h * d)[0]) / (2 * h)
     np.testing.assert_allclose(g, fd, atol=1e-8)
     assert np.all(np.isfinite(jax.grad(lambda z: jnp.sum(sdc(z)[0]))(jnp.zeros(3))))

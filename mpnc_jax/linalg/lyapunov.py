@@ -138,7 +138,7 @@ def solve_lyapunov(
     gamma = jnp.asarray(gamma, A.dtype)
     eye = jnp.eye(n, dtype=A.dtype)
     Am = A - gamma * eye
-    F = gj_solve(Am, A + gamma * eye)
-    W = gj_solve(Am, Q)                      # (A - gI)^-1 Q
-    C = 2.0 * gamma * gj_solve(Am, W.T).T    # 2g (A - gI)^-1 Q (A - gI)^-T
+    F = gj_solve(Am, A + gamma * eye, unroll=False)  # one-off solves: small program
+    W = gj_solve(Am, Q, unroll=False)                      # (A - gI)^-1 Q
+    C = 2.0 * gamma * gj_solve(Am, W.T, unroll=False).T    # 2g (A - gI)^-1 Q (A - gI)^-T
     return _stein(F, C, maxiter)

@@ -254,9 +254,9 @@ def _care_iterate(A, B, Q, R, tol, maxiter):
     G = _sym(B @ gj_solve(R, B.T))
     Q = _sym(Q)
     g = _care_gamma(A, G, Q)
-    Ag_inv = gj_solve(A - g * eye, eye)          # (A - gI)^-1
+    Ag_inv = gj_solve(A - g * eye, eye, unroll=False)          # (A - gI)^-1
     W = (A - g * eye).T + Q @ Ag_inv @ G         # W = Ag' + Q Ag^-1 G, and V = Ag + G Ag^-T Q = W'
-    W_inv = gj_solve(W, eye)
+    W_inv = gj_solve(W, eye, unroll=False)
     A0 = eye + 2.0 * g * W_inv.T                 # I + 2g V^-1
     G0 = 2.0 * g * (Ag_inv @ G @ W_inv)          # 2g Ag^-1 G W^-1
     H0 = 2.0 * g * (W_inv @ Q @ Ag_inv)          # 2g W^-1 Q Ag^-1
@@ -378,7 +378,7 @@ def _care_impl(A, B, Q, R) -> RiccatiSolution:
     eye = jnp.eye(n, dtype=A.dtype)
     g = jnp.linalg.norm(Ac) / jnp.sqrt(jnp.asarray(n, A.dtype))
     g = jnp.where(g > 0, g, jnp.ones_like(g))
-    rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye))
+    rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye, unroll=False))
     return _certify(X, iters, converged, residual, rho, lambda Xf: _care_gain(B, R, Xf))
 
 
