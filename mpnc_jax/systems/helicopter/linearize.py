@@ -29,12 +29,14 @@ def fast_indices(p: HelicopterParams) -> tuple[int, ...]:
     return tuple(idx + [22, 23, 24, 25])
 
 
+@jax.jit
 def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Continuous Jacobians ``A = d deriv/ds`` (26, 26) and ``B = d deriv/dc`` (26, 4)."""
     A, B = jax.jacfwd(truth.deriv, argnums=(1, 2))(p, s, c)
     return A, B
 
 
+@jax.jit
 def linearize_step(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Jacobians of the one-sample map ``step``: ``Phi`` (26, 26), ``Gamma`` (26, 4)."""
     return jax.jacfwd(truth.step, argnums=(1, 2))(p, s, c)

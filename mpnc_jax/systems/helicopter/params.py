@@ -77,8 +77,14 @@ class HelicopterParams:
 
     Integration (static):
       dt: sample time, s (0.097, the paper).
-      n_substeps: RK4 substeps per sample (static int).
+      n_substeps: RK4 substeps per sample (static int). 2 (h = 0.0485 s) is stable
+        with the quasi-steady tail inflow: the fastest pole is the advancing flap
+        mode, -10 +- 51j rad/s, |h lambda| = 2.5 inside RK4's region (the lag model's
+        -120 rad/s tail-inflow pole needs >= 5). Against 10 substeps, 2 s step
+        responses agree to about 1e-3 relative.
       n_psi, n_r: azimuth and radial quadrature points of the blade grid (static).
+        8 x 6 reproduces the 16 x 8 trims (hover to 120 ft/s) and step responses to
+        4 digits (uniform azimuth points integrate harmonics up to 7/rev exactly).
       tail_inflow_dynamic: if True, lambdaT is a first-order state with the
         Pitt-Peters-type lag (pole about -120 rad/s, needs h <= ~0.02 s); if False
         (default) lambdaT is quasi-steady (solved by a fixed number of Newton
@@ -160,7 +166,7 @@ class HelicopterParams:
 
     # integration / discretisation (static)
     dt: float = struct.field(pytree_node=False, default=0.097)
-    n_substeps: int = struct.field(pytree_node=False, default=4)
-    n_psi: int = struct.field(pytree_node=False, default=16)
-    n_r: int = struct.field(pytree_node=False, default=8)
+    n_substeps: int = struct.field(pytree_node=False, default=2)
+    n_psi: int = struct.field(pytree_node=False, default=8)
+    n_r: int = struct.field(pytree_node=False, default=6)
     tail_inflow_dynamic: bool = struct.field(pytree_node=False, default=False)

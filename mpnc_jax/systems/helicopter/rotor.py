@@ -52,13 +52,45 @@ class RotorOut(NamedTuple):
 
 
 def soft_sat(x, limit):
-    """Smooth saturation ``x / (1 + (x/limit)^8)^(1/8)``: slope 1 at 0, peak about ``limit``.
+    """Smooth saturation ``x / (1 + (x/limit)^8)^(1/8)``: slope 1 at 0, tends to ``+-limit``.
 
-    Linear to within 0.2% below 0.6 ``limit``; finite gradients everywhere.
+    Linear to within 0.21% up to 0.6 ``limit`` (relative error ~ (x/limit)^8 / 8); finite gradients everywhere. The
+    eighth root is three square roots (cheaper than ``pow`` on CPU).
     """
     t = (x / limit) ** 2
     t2 = t * t
-    return x * (1.0 + t2 * t2) ** (-0.125)
+    return x / jnp.sqrt(jnp.sqrt(jnp.sqrt(1.0 + t2 * t2)))
+
+
+def asin_series(x):
+    """``arcsin(x)`` to O(x^9): error < 4e-5 rad for |x| <= 0.4, 2e-3 at 0.6.
+
+    Used for the inflow angle ``phi = arcsin(U_P / U)``: cheaper than ``atan2``,
+    finite everywhere (|x| <= 1 by construction).
+    """
+    x2 = x * x
+    return x * (1.0 + x2 * (1.0 / 6.0 + x2 * (3.0 / 40.0 + x2 * (5.0 / 112.0))))
+
+
+def pitt_peters_Linv_apply(Xc, Xs, l0, l1c, l1s):
+    """``L^-1 lambda`` in SHAFT axes, ordering (lambda0, lambda1c, lambda1s).
+
+    ``L`` is the Pitt-Peters matrix of helicopter-model.md 1.2 in wind axes (ordering
+    (lambda0, lambda1s, lambda1c)): [[1/2, 0, -k X], [0, 2(1+X^2), 0], [k X, 0, 2(1-X^2)]],
+    ``k = 15 pi/64``, ``X = tan(chi/2)``; wind axes are rotated by ``beta_w`` from the
+    shaft axes. ``Xc = X cos(beta_w)``, ``Xs = X sin(beta_w)``. The rotated inverse
+    is written in closed form in ``Xc, Xs`` (smooth at X = 0, where the rotation is
+    undefined but irrelevant).
+    """
+    X2 = Xc * Xc + Xs * Xs
+    D = 1.0 - X2 + _K_PP * _K_PP * X2
+    kD = _K_PP / D
+    gXX = (2.0 - _K_PP * _K_PP) / (2.0 * D * (1.0 + X2))
+    bb = 0.5 / (1.0 + X2)
+    Li0 = 2.0 * (1.0 - X2) / D * l0 + kD * (Xc * l1c - Xs * l1s)
+    Li1 = -kD * Xc * l0 + (bb + gXX * Xc * Xc) * l1c - gXX * Xc * Xs * l1s
+    Li2 = kD * Xs * l0 - gXX * Xc * Xs * l1c + (bb + gXX * Xs * Xs) * l1s
+    return Li0, Li1, Li2
 
 
 def _grid(n_psi: int, n_r: int, r0: float, r1: float):
@@ -93,12 +125,13 @@ def main_rotor(p: HelicopterParams, vel, omega, beta, beta_dot, lam, theta, rho)
       lam (3,): (lambda0, lambda1c, lambda1s).  theta (3,): actual (theta0 at 0.75 R,
       theta1c, theta1s), rad.  rho: air density, slug/ft^3.
     """
+    dtype = jnp.result_type(vel, omega, beta, beta_dot, lam, theta)
     psi, xg, wg = _grid(p.n_psi, p.n_r, 0.0, 1.0)
-    cpsi = jnp.asarray(np.cos(psi))[:, None]  # (n_psi, 1)
-    spsi = jnp.asarray(np.sin(psi))[:, None]
+    cpsi = jnp.asarray(np.cos(psi), dtype=dtype)[:, None]  # (n_psi, 1)
+    spsi = jnp.asarray(np.sin(psi), dtype=dtype)[:, None]
     half = 0.5 * (p.tip_loss - p.root_cutout)
-    r = (p.root_cutout + half * (jnp.asarray(xg) + 1.0))[None, :]  # (1, n_r)
-    w = half * jnp.asarray(wg)  # (n_r,)
+    r = (p.root_cutout + half * (jnp.asarray(xg, dtype=dtype) + 1.0))[None, :]  # (1, n_r)
+    w = (half * jnp.asarray(wg, dtype=dtype))[None, :]  # (1, n_r)
 
     Om, R = p.Omega, p.R
     OR = Om * R
@@ -114,20 +147,21 @@ def main_rotor(p: HelicopterParams, vel, omega, beta, beta_dot, lam, theta, rho)
     UP = (muz - l0 - r * (l1c * cpsi + l1s * spsi) - r * beta_prime
           - beta_psi * (mux * cpsi - muy * spsi) + r * (qbar * cpsi + pbar * spsi))
     th = theta[0] + p.twist * (r - 0.75) + theta[1] * cpsi + theta[2] * spsi
-    alpha = th + jnp.arctan2(UP, UT)
+    U = jnp.sqrt(UT * UT + UP * UP + 1e-12)
+    alpha = th + asin_series(UP / U)  # inflow angle phi = arcsin(U_P/U) (= atan2(U_P, U_T), U_T > 0)
     cl = p.lift_slope * soft_sat(alpha, p.alpha_stall)
     cd = p.cd0 + p.cd2 * alpha * alpha
-    U = jnp.sqrt(UT * UT + UP * UP)
     k = 0.5 * rho * p.chord * OR * OR * R
-    dFP = k * U * (cl * UT + cd * UP)  # lb per unit rbar, up (out of the disc)
-    dFT = k * U * (cd * UT - cl * UP)  # lb per unit rbar, opposing rotation
+    kw = k * U * w  # quadrature weight folded in
+    dFP = kw * (cl * UT + cd * UP)  # lb (per quadrature point), up (out of the disc)
+    dFT = kw * (cd * UT - cl * UP)  # lb, opposing rotation
 
-    FP = dFP @ w  # (n_psi,)
-    FT = dFT @ w
     ebar = p.e_hinge / R
-    Mf = dFP @ (w * (r[0] - ebar) * R)  # flap moment about the hinge, ft lb
-    Mr = dFP @ (w * r[0] * R)  # lift moment about the hub centre, ft lb
-    Qb = dFT @ (w * r[0] * R)  # torque per blade, ft lb
+    FP = jnp.sum(dFP, axis=1)  # (n_psi,)
+    FT = jnp.sum(dFT, axis=1)
+    Mr = jnp.sum(dFP * (r * R), axis=1)  # lift moment about the hub centre, ft lb
+    Mf = Mr - (ebar * R) * FP  # flap moment about the hinge, ft lb
+    Qb = jnp.sum(dFT * (r * R), axis=1)  # torque per blade, ft lb
 
     c1, s1 = cpsi[:, 0], spsi[:, 0]
     bpsi = beta_psi[:, 0]
@@ -176,17 +210,8 @@ def main_rotor(p: HelicopterParams, vel, omega, beta, beta_dot, lam, theta, rho)
     ln = l0 - muz
     VT = jnp.sqrt(mu2 + ln * ln + p.inflow_eps ** 2)
     Vm = (mu2 + ln * (ln + l0)) / VT
-    den = VT + ln
-    Xc, Xs = mux / den, muy / den
-    X2 = Xc * Xc + Xs * Xs
-    D = 1.0 - X2 + _K_PP * _K_PP * X2
-    kD = _K_PP / D
-    gXX = (2.0 - _K_PP * _K_PP) / (2.0 * D * (1.0 + X2))
-    bb = 0.5 / (1.0 + X2)
-    # L^-1 lambda in shaft axes, ordering (lambda0, lambda1c, lambda1s)
-    Li0 = 2.0 * (1.0 - X2) / D * l0 + kD * (Xc * l1c - Xs * l1s)
-    Li1 = -kD * Xc * l0 + (bb + gXX * Xc * Xc) * l1c - gXX * Xc * Xs * l1s
-    Li2 = kD * Xs * l0 - gXX * Xc * Xs * l1c + (bb + gXX * Xs * Xs) * l1s
+    den = VT + ln  # tan(chi/2) = mu / (V_T + lambda_net): no atan2, smooth at mu = 0
+    Li0, Li1, Li2 = pitt_peters_Linv_apply(mux / den, muy / den, l0, l1c, l1s)
     l0d = Om / _M0_PP * (CT - VT * Li0)
     l1cd = Om / _M1_PP * (-CM - Vm * Li1)
     l1sd = Om / _M1_PP * (-CL - Vm * Li2)

@@ -105,7 +105,8 @@ def deriv(p: HelicopterParams, s: jax.Array, c: jax.Array) -> jax.Array:
     ydot = (cth * sps * u + (sph * sth * sps + cph * cps) * v + (cph * sth * sps - sph * cps) * w)
     zdot = -sth * u + sph * cth * v + cph * cth * w
 
-    cmd = jnp.clip(c, -control_limits(p), control_limits(p))
+    lim = control_limits(p).astype(s.dtype)
+    cmd = jnp.clip(c, -lim, lim)
     servo_dot = (cmd - s[IDX_SERVO]) / p.tau_servo
     lamT_dot = tr.lambda_dot if p.tail_inflow_dynamic else jnp.zeros_like(tr.lambda_dot)
 
@@ -127,17 +128,30 @@ def with_qs_tail_inflow(p: HelicopterParams, s: jax.Array) -> jax.Array:
     return s.at[IDX_LAMBDA_T].set(tail_inflow_qs(p, s))
 
 
+_MAX_UNROLL = 4
+
+
 def step(p: HelicopterParams, s: jax.Array, c: jax.Array) -> jax.Array:
-    """One sample ``p.dt`` with zero-order-hold command ``c``: ``p.n_substeps`` RK4 substeps (unrolled)."""
+    """One sample ``p.dt`` with zero-order-hold command ``c``: ``p.n_substeps`` RK4 substeps.
+
+    Substeps are unrolled up to 4 (fastest at run time) and run in a
+    ``lax.fori_loop`` beyond (bounded compile time).
+    """
     h = p.dt / p.n_substeps
-    f = lambda x: deriv(p, x, c)  # noqa: E731
-    x = s
-    for _ in range(p.n_substeps):
-        k1 = f(x)
-        k2 = f(x + (0.5 * h) * k1)
-        k3 = f(x + (0.5 * h) * k2)
-        k4 = f(x + h * k3)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def rk4(_, x):
+        k1 = deriv(p, x, c)
+        k2 = deriv(p, x + (0.5 * h) * k1, c)
+        k3 = deriv(p, x + (0.5 * h) * k2, c)
+        k4 = deriv(p, x + h * k3, c)
+        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    if p.n_substeps <= _MAX_UNROLL:
+        x = s
+        for i in range(p.n_substeps):
+            x = rk4(i, x)
+    else:
+        x = jax.lax.fori_loop(0, p.n_substeps, rk4, s)
     return with_qs_tail_inflow(p, x)
 
 
