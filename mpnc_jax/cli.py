@@ -75,7 +75,10 @@ def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
     spec = flight_spec(sc, ctrl)
     chunked = name == "mpnc"
     t0 = time.perf_counter()
-    res = fly(spec, sc.s0, progress=(f"{name}" if (chunked and progress) else False), jit_whole=not chunked)
+    import jax
+
+    key = jax.random.PRNGKey(int(mpnc_opts.get("seed", 0)))
+    res = fly(spec, sc.s0, key, progress=(f"{name}" if (chunked and progress) else False), jit_whole=not chunked)
     wall = time.perf_counter() - t0
     m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
     m.update({"controller": name, "speed_ftps": float(sc.task.path.speed),
@@ -88,9 +91,9 @@ def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
                                  "max": float(lat.max()), "n": int(lat.size)}
         m["real_time_factor"] = float(sc.n_steps * sc.plant.dt / res.wall_seconds)
         pi = res.plan_info
-        if isinstance(pi, dict) and "cost_first" in pi:
-            m["training_cost_per_update"] = {"first_epoch": np.asarray(pi["cost_first"]).tolist(),
-                                             "last_epoch": np.asarray(pi["cost_last"]).tolist()}
+        if isinstance(pi, dict) and "train_cost_first" in pi:
+            m["training_cost_per_update"] = {"first_epoch": np.asarray(pi["train_cost_first"]).tolist(),
+                                             "last_epoch": np.asarray(pi["train_cost_last"]).tolist()}
     if out_dir:
         _save(out_dir, name, sc, res, m)
     return res, m

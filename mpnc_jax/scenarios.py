@@ -84,8 +84,6 @@ def make_controller(name: str, sc: HelicopterScenario, **mpnc_options):
     if name == "sdre":
         return SDREController(Q=sc.weights.Q, R=sc.weights.R, fallback_K=sc.lq_gain)
     if name == "mpnc":
-        from mpnc_jax.mpnc.factory import helicopter_mpnc
-
         return helicopter_mpnc(sc, **mpnc_options)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
 
@@ -93,3 +91,43 @@ def make_controller(name: str, sc: HelicopterScenario, **mpnc_options):
 def flight_spec(sc: HelicopterScenario, controller) -> FlightSpec:
     return FlightSpec(truth=sc.plant, model=sc.plant, controller=controller, task=sc.task,
                       weights=sc.weights, monitor=sc.monitor, n_steps=sc.n_steps)
+
+
+#: Feature scales for the helicopter network inputs (``helicopter_features`` order:
+#: u v w [ft/s], p q r [rad/s], sin/cos of psi theta phi, then e in controller order):
+#: the network sees ``z / Z_SCALE`` of order one.
+Z_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 0.3), np.ones(6), E_MAX])
+
+
+#: Delta-bar-delta settings for the helicopter at ``default_weights()``. The rates are
+#: weight change per unit of cost gradient, so they scale with 1 / (cost scale). Chosen
+#: by a sweep over one 25-sample horizon at four points of an SDRE flight (level 1,
+#: 10 epochs): initial rate 1e-6 / 2e-6 / 5e-6 (kappa = rate / 10) and adam(1e-3);
+#: 2e-6 lowered the horizon cost most reliably (227 -> 25, 406 -> 49, 154 -> 87);
+#: 5e-6 overshot for the first epochs, the paper-style kappa = 1e-3 with rate 1e-2
+#: diverged to NaN in the first update.
+HELICOPTER_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=1e-4)
+
+
+def helicopter_mpnc(sc: HelicopterScenario, *, level="3", hidden: int = 200, horizon: int = 25, update: int = 5,
+                    epochs: int = 10, alpha: float = 0.7, cost_to_go: bool = True, seed: int = 0,
+                    optimizer=None):
+    """The paper's MPNC for the helicopter scenario (defaults: 200 neurons, 25/5, 10 epochs, level 3).
+
+    The network's initialization seed is the flight's PRNG key (``mpnc fly --seed``);
+    ``seed`` is accepted here for the CLI's option set and not used otherwise.
+    """
+    from mpnc_jax.mpnc.controller import MPNCController
+    from mpnc_jax.mpnc.jacobians import strategy_for_level
+    from mpnc_jax.mpnc.optim import delta_bar_delta
+    from mpnc_jax.mpnc.policy import helicopter_features
+    from mpnc_jax.mpnc.train import MPNCConfig
+
+    del seed
+    if optimizer is None:
+        optimizer = delta_bar_delta(**HELICOPTER_DBD)
+    cfg = MPNCConfig(hidden=int(hidden), horizon=int(horizon), update=int(update), epochs=int(epochs),
+                     alpha=float(alpha), use_cost_to_go=bool(cost_to_go))
+    return MPNCController.create(sc.plant, sc.weights, cfg, strategy=strategy_for_level(level),
+                                 optimizer=optimizer, features=helicopter_features,
+                                 z_scale=jnp.asarray(Z_SCALE), fallback_K=sc.lq_gain)
