@@ -130,6 +130,7 @@ def test_training_lowers_cost_within_updates(l3_flight):
     first = np.array([i["train_cost_first"] for i in l3_flight["infos"]])
     last = np.array([i["train_cost_last"] for i in l3_flight["infos"]])
     assert np.all(np.isfinite(first)) and np.all(np.isfinite(last))
+    assert all(bool(np.all(i["train_ok"])) for i in l3_flight["infos"])
     assert l3_flight["infos"][0]["train_costs"].shape == (5,)
     # the first update starts from the (weakened, alpha = 0.7) SDRE: training must cut its cost
     assert last[0] < 0.8 * first[0], (first[0], last[0])
@@ -177,3 +178,26 @@ def test_other_levels_train(strategy, opt):
     assert np.all(np.isfinite(costs)) and np.all(np.isfinite(np.asarray(info2.costs)))
     assert costs[-1] < costs[0], costs
     assert bool(jnp.all(state.cache.valid)) and int(state.cache.k0) == 2
+
+
+class NanTask(WavyTask):
+    """A target that becomes NaN from sample ``nan_from`` on (a leaf: one program for all values)."""
+
+    nan_from: float = 3.0
+
+    def desired(self, x, k):
+        return jnp.where(k >= self.nan_from, jnp.nan, super().desired(x, k))
+
+
+def test_nonfinite_cost_skips_steps_and_keeps_weights_finite():
+    plant = make_plant()
+    cfg = MPNCConfig(hidden=4, horizon=4, update=2, epochs=3)
+    opt = optax.sgd(0.1)
+    policy = MPNCController.create(plant, WEIGHTS, cfg).policy
+    update = make_update(policy, WEIGHTS, SDRE(WEIGHTS.Q, WEIGHTS.R), cfg, SDCJacobian(), opt)
+    state0 = init_train_state(policy, opt, plant, cfg, jax.random.PRNGKey(2))
+    state, info = update(plant, NanTask(), state0, S0, 0)
+    assert not np.any(np.isfinite(np.asarray(info.costs))) and not np.any(np.asarray(info.ok))
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), state.params, state0.params)
+    state, info = update(plant, NanTask(nan_from=1e9), state0, S0, 0)   # same program, finite target
+    assert np.all(np.asarray(info.ok)) and np.all(np.isfinite(np.asarray(info.costs)))

@@ -5,8 +5,9 @@
 * ``plan`` (every ``update_every = cfg.update`` samples) -> one training update over the
   next ``cfg.horizon`` samples from the current truth state (E epochs, one compiled
   program); weights, optimizer state and cache carry over to the next update. ``info``:
-  ``train_cost_first``, ``train_cost_last`` (J at the first and last epoch) and
-  ``train_costs (E,)``.
+  ``train_cost_first``, ``train_cost_last`` (J at the first and last epoch),
+  ``train_costs (E,)`` and ``train_ok (E,)`` (False where a non-finite cost or gradient
+  made that epoch skip its step; the weights then stay finite).
 * ``act`` -> eq. 5 with the current weights and the SDRE gain re-solved at the current
   state: ``u = alpha * Nnet(x, e) - (1 - alpha) K(x) e``; ``info``: ``u_net``, ``u_sdre``
   (``-K e``), ``sdre_ok``.
@@ -82,7 +83,7 @@ class MPNCController(Controller):
     def plan(self, plant, task, state, s, k):
         state, info = self._update()(plant, task, state, s, k)
         return state, {"train_cost_first": info.costs[0], "train_cost_last": info.costs[-1],
-                       "train_costs": info.costs}
+                       "train_costs": info.costs, "train_ok": info.ok}
 
     def act(self, plant, task, state, s, k):
         x = plant.observe(s)

@@ -74,9 +74,14 @@ class TrainState(struct.PyTreeNode):
 
 
 class UpdateInfo(struct.PyTreeNode):
-    """Per-update record: ``costs (E,)`` the rollout cost J at each epoch (before its step)."""
+    """Per-update record, one entry per epoch.
+
+    costs: (E,) rollout cost J at each epoch (before its optimizer step).
+    ok: (E,) bool; False where J or its gradient was non-finite and the step was skipped.
+    """
 
     costs: jax.Array
+    ok: jax.Array
 
 
 def init_train_state(policy, optimizer: optax.GradientTransformation, plant, cfg: MPNCConfig,
@@ -100,8 +105,13 @@ def train_horizon(plant, task, policy, weights, sdre, cfg: MPNCConfig, strategy:
         (J, aux), g = jax.value_and_grad(
             lambda p: rollout(plant, task, policy, p, s, k, weights, sdre, cfg, rule, cache),
             has_aux=True)(params)
-        updates, opt_state = optimizer.update(g, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), (J, aux)
+        new_updates, new_opt_state = optimizer.update(g, opt_state, params)
+        # A non-finite cost or gradient (e.g. a diverging rollout) must not poison the
+        # weights: that epoch's step is skipped (outcome recorded, no exception).
+        ok = jnp.isfinite(J) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(g)]))
+        params = jax.tree.map(lambda p, u: jnp.where(ok, (p + u).astype(p.dtype), p), params, new_updates)
+        opt_state = jax.tree.map(lambda n, o: jnp.where(ok, n, o), new_opt_state, opt_state)
+        return (params, opt_state), ((J, ok), aux)
 
     carry = (state.params, state.opt_state)
     E = cfg.epochs
@@ -115,16 +125,16 @@ def train_horizon(plant, task, policy, weights, sdre, cfg: MPNCConfig, strategy:
         if E > 1:
             carry, Jl = lax.scan(lambda c, _: _later(epoch, strategy.later, new_cache, c),
                                  carry, None, length=E - 1)
-            Js = jnp.concatenate([J1[None], Jl])
+            Js = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), J1, Jl)
         else:
-            Js = J1[None]
+            Js = jax.tree.map(lambda a: a[None], J1)
     params, opt_state = carry
-    return TrainState(params, opt_state, new_cache), UpdateInfo(Js)
+    return TrainState(params, opt_state, new_cache), UpdateInfo(*Js)
 
 
 def _later(epoch, rule, cache, carry):
-    carry, (J, _aux) = epoch(rule, cache, carry)
-    return carry, J
+    carry, (J_ok, _aux) = epoch(rule, cache, carry)
+    return carry, J_ok
 
 
 _train_horizon_jit = jax.jit(train_horizon, static_argnames=("strategy", "optimizer"))
