@@ -90,7 +90,7 @@ def _newton(p: HelicopterParams, z0, speed, altitude):
         r = fun(z)
         J = jax.jacfwd(fun)(z)
         dz = jnp.linalg.solve(J, r)
-        # guard against wild first steps far from trim (1 rad on any angle)
+        # guard against wild first steps far from trim: at most 0.5 (rad) on any unknown
         scale = jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.max(jnp.abs(dz)), 1e-300))
         return z - scale * dz
 
@@ -135,7 +135,7 @@ def trim_report(p: HelicopterParams, speed_ftps: float = 0.0, altitude_ft: float
     Keys: speed_ftps, altitude_ft, controls_deg {theta0 (0.75 R), theta1c,
     theta1s, thetaT (0.75 R_T)}, theta_deg, phi_deg, flapping_deg {beta0,
     beta1c, beta1s}, lambda0, lambda1c, lambda1s, lambdaT, lambda0_momentum
-    (sqrt(CT/2)), CT, thrust_main_lb, thrust_tail_lb, power_hp, power_main_hp,
+    (sqrt(CT/2): the hover momentum value, a reference only at speed 0), CT, thrust_main_lb, thrust_tail_lb, power_hp, power_main_hp,
     power_tail_hp, converged, residual_norm.
     """
     res = trim(p, speed_ftps, altitude_ft)
