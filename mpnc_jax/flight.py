@@ -148,13 +148,21 @@ def fly_scan(spec: FlightSpec, s0, key) -> tuple[StepRecord, Any, FlightState]:
     return _flatten_chunks(recs, spec.n_steps), pinfo, fs
 
 
-def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None) -> FlightResult:
-    """Fly ``spec`` from truth state ``s0`` and return a :class:`FlightResult`.
+_init_jit = jax.jit(init_flight)
+_plan_jit = jax.jit(plan_chunk)
+_advance_jit = jax.jit(advance_chunk)
+_fly_scan_jit = jax.jit(fly_scan)
 
-    ``jit_whole`` (default: True for controllers with ``update_every == 1`` style
-    feedback laws that need no per-update timing, i.e. when ``progress`` is off)
-    compiles the whole flight as one program; otherwise the flight runs chunk by
-    chunk from Python with a progress bar and per-update latency measurement.
+
+def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None) -> FlightResult:
+    """Fly ``spec`` from truth state ``s0 (n_state,)`` and return a :class:`FlightResult`.
+
+    ``jit_whole`` (default: ``not progress``) runs :func:`fly_scan` as one compiled
+    program; otherwise the flight runs chunk by chunk from Python with a progress
+    bar (``progress`` True or a label) and each update's latency measured
+    (``FlightResult.update_seconds``, one entry per chunk). Compiled programs are
+    cached per process: a second flight with the same shapes does not recompile.
+    ``compile_seconds`` is the first (compiling) call minus a steady call.
     Validates ``s0`` eagerly (shape, finiteness).
     """
     s0 = jnp.asarray(s0)
@@ -167,39 +175,38 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
         jit_whole = not progress
     if jit_whole:
         t0 = time.perf_counter()
-        compiled = jax.jit(fly_scan).lower(spec, s0, key).compile()
+        jax.block_until_ready(_fly_scan_jit(spec, s0, key))
         t1 = time.perf_counter()
-        recs, pinfo, fs = jax.block_until_ready(compiled(spec, s0, key))
+        recs, pinfo, fs = jax.block_until_ready(_fly_scan_jit(spec, s0, key))
         t2 = time.perf_counter()
-        return FlightResult(recs, pinfo, fs, None, t2 - t1, t1 - t0)
+        return FlightResult(recs, pinfo, fs, None, t2 - t1, max(t1 - t0 - (t2 - t1), 0.0))
 
     t0 = time.perf_counter()
-    init_j = jax.jit(init_flight)
-    plan_j = jax.jit(plan_chunk)
-    adv_j = jax.jit(advance_chunk)
-    fs = jax.block_until_ready(init_j(spec, s0, key))
+    fs = jax.block_until_ready(_init_jit(spec, s0, key))
     j0 = jnp.int32(0)
-    plan_c = plan_j.lower(spec, fs, j0).compile()
-    fs_p, _ = plan_c(spec, fs, j0)
-    adv_c = adv_j.lower(spec, fs_p, j0).compile()
+    warm, _ = jax.block_until_ready(_plan_jit(spec, fs, j0))  # compiles plan
+    jax.block_until_ready(_advance_jit(spec, warm, j0))  # compiles advance
     t1 = time.perf_counter()
     bar = Progress(spec.n_chunks, desc=progress if isinstance(progress, str) else "flight", enabled=bool(progress))
     pinfos, recs, lat = [], [], []
     for j in range(spec.n_chunks):
         jj = jnp.int32(j)
         ta = time.perf_counter()
-        fs, pinfo = jax.block_until_ready(plan_c(spec, fs, jj))
+        fs, pinfo = jax.block_until_ready(_plan_jit(spec, fs, jj))
         lat.append(time.perf_counter() - ta)
-        fs, rec = adv_c(spec, fs, jj)
+        fs, rec = _advance_jit(spec, fs, jj)
         pinfos.append(pinfo)
         recs.append(rec)
-        bar.update(1, crashed=int(fs.code) != 0 if j % 8 == 7 else None)
+        bar.update(1, crashed=(int(fs.code) != 0) if j % 8 == 7 else None)
     jax.block_until_ready(fs)
     t2 = time.perf_counter()
     bar.close()
+    lat = np.asarray(lat)
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     records = _flatten_chunks(stack(recs), spec.n_steps)
-    return FlightResult(records, stack(pinfos), fs, np.asarray(lat), t2 - t1, t1 - t0)
+    # the warm-up ran one plan and one advance besides compiling them
+    per_chunk = (t2 - t1) / spec.n_chunks
+    return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, max(t1 - t0 - per_chunk, 0.0))
 
 
 def crash_summary(final: FlightState, dt: float) -> dict:
