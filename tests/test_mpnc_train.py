@@ -79,6 +79,13 @@ def test_nonfinite_state_and_bad_objects_rejected():
 # --------------------------------------------------------------------------- the update
 
 
+@jax.jit
+def _cost_and_step(plant, task, s, u, k):
+    """Closed-loop bookkeeping: eq. 3 stage cost at sample k, then the truth step."""
+    e = task.tracking_error(plant.observe(s), k)
+    return stage_cost(plant, WEIGHTS, e, u), plant.step(s, u)
+
+
 @pytest.fixture(scope="module")
 def l3_flight():
     """A closed-loop MPNC flight at level 3 (hidden 16, N=10, U=2, E=5, delta-bar-delta)."""
@@ -94,10 +101,10 @@ def l3_flight():
             state, info = ctrl.plan(plant, task, state, s, k)
             infos.append(jax.tree.map(np.asarray, info))
         u, state, _ = act(state, s, k)
+        c, s = _cost_and_step(plant, task, s, u, k)
+        total += float(c)
         if traces_after_first is None:
             traces_after_first = len(TRACES)
-        total += float(stage_cost(plant, WEIGHTS, task.tracking_error(plant.observe(s), k), u))
-        s = plant.step(s, u)
     return dict(total=total, infos=infos, traces_first=traces_after_first, traces_end=len(TRACES),
                 state=state, s_end=s)
 
@@ -113,9 +120,8 @@ def _sdre_alone_cost():
         Phi, Gamma = (np.asarray(M) for M in plant.sdc(x))
         P = scipy.linalg.solve_discrete_are(Phi, Gamma, Q, R)
         K = np.linalg.solve(R + Gamma.T @ P @ Gamma, Gamma.T @ P @ Phi)
-        u = jnp.asarray(-K @ np.asarray(e))
-        total += float(stage_cost(plant, WEIGHTS, e, u))
-        s = plant.step(s, u)
+        c, s = _cost_and_step(plant, task, s, jnp.asarray(-K @ np.asarray(e)), k)
+        total += float(c)
     return total
 
 

@@ -96,11 +96,17 @@ def init_cache(n_x: int, n_u: int, horizon: int, dtype=None) -> JacobianCache:
 
 
 def record_cache(mats: StepMatrices, P: jax.Array, k0: jax.Array) -> JacobianCache:
-    """The cache written by a first epoch: stacked ``mats`` (leading axis N), ``P``, start ``k0``."""
+    """The cache written by a first epoch: stacked ``mats`` (leading axis N), ``P``, start ``k0``.
+
+    Entries are marked valid where all three matrices are finite (a diverged step is
+    never reused by a later horizon).
+    """
     mats = jax.tree.map(lax.stop_gradient, mats)
-    N = mats.Phi.shape[0]
+    valid = jnp.ones(mats.Phi.shape[:1], bool)
+    for M in mats:
+        valid = valid & jnp.all(jnp.isfinite(M), axis=(1, 2))
     return JacobianCache(mats.Phi, mats.Gamma, mats.K, lax.stop_gradient(P),
-                         jnp.ones((N,), bool), jnp.asarray(k0, jnp.int32))
+                         valid, jnp.asarray(k0, jnp.int32))
 
 
 # --------------------------------------------------------------------------- SDRE design

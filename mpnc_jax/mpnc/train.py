@@ -5,7 +5,8 @@ first epoch with ``strategy.first`` (which writes the Jacobian cache), then
 ``E - 1`` epochs with ``strategy.later`` in one ``lax.scan`` (a single scan over all
 ``E`` epochs where both rules coincide). Each epoch is ``value_and_grad`` of
 :func:`mpnc_jax.mpnc.rollout.rollout` with respect to the network weights and one
-optax update. :func:`make_update` wraps it in one ``jax.jit``: the whole update is
+optax update; an epoch whose cost or gradient is non-finite skips its step (recorded
+in :class:`UpdateInfo`). :func:`make_update` wraps it in one ``jax.jit``: the whole update is
 one compiled program, reused across updates (new ``s``, ``k``, weights, caches and
 cost weights are arguments, not constants).
 """
