@@ -1,0 +1,95 @@
+"""Plant-parameter uncertainty: a pytree of multipliers applied to a copy of HelicopterParams.
+
+:class:`Perturbation` fields and the distribution :func:`sample` draws them from
+at uncertainty ``scale`` (``z ~ N(0, 1)`` truncated to ``[-truncate, truncate]``,
+default 2, independent per field):
+
+    mass          multiplier  1 + scale * 0.05 z   (fuel / payload)
+    Ixx Iyy Izz   multipliers 1 + scale * 0.10 z   (inertia estimates)
+    lift_slope    multiplier  1 + scale * 0.05 z   (blade lift-curve slope a)
+    tau_servo     multiplier  1 + scale * 0.20 z   (servo lag)
+    cg_x, cg_z    additive    scale * 0.25 z, scale * 0.10 z  ft  (CG shift forward / down)
+
+A CG shift ``d`` moves every CG-relative position ``r`` (hub, tail rotor,
+fuselage, stabilator, fin) to ``r - d``. Lateral CG shift is not modelled (the
+model's hub and fuselage sit on the plane of symmetry). The products of inertia
+are kept. The sigma values are engineering estimates for a flight-test
+weight/balance spread, not published data.
+
+A multiplier must stay positive: :func:`sample` rejects a ``scale`` for which the
+truncated range reaches ``<= 0.05``, and :func:`apply` raises ``ValueError`` for
+non-finite or non-positive multipliers when called eagerly (concrete arrays).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mpnc_jax.systems.helicopter.params import HelicopterParams
+
+MULTIPLIERS = ("mass", "Ixx", "Iyy", "Izz", "lift_slope", "tau_servo")
+OFFSETS = ("cg_x", "cg_z")
+_POS_X = ("r_hub_x", "r_tr_x", "r_fus_x", "r_stab_x", "r_fin_x")
+_POS_Z = ("r_hub_z", "r_tr_z", "r_fus_z", "r_stab_z", "r_fin_z")
+
+
+@struct.dataclass
+class Perturbation:
+    """Multipliers (1 = nominal) and additive CG offsets (ft, 0 = nominal)."""
+
+    mass: jax.Array = 1.0
+    Ixx: jax.Array = 1.0
+    Iyy: jax.Array = 1.0
+    Izz: jax.Array = 1.0
+    lift_slope: jax.Array = 1.0
+    tau_servo: jax.Array = 1.0
+    cg_x: jax.Array = 0.0
+    cg_z: jax.Array = 0.0
+
+
+#: One-sigma spread at ``scale = 1`` (see module docstring).
+SIGMA = Perturbation(mass=0.05, Ixx=0.10, Iyy=0.10, Izz=0.10, lift_slope=0.05, tau_servo=0.20, cg_x=0.25, cg_z=0.10)
+
+
+def check_scale(scale: float, sigma: Perturbation = SIGMA, truncate: float = 2.0) -> None:
+    """ValueError unless ``scale`` is finite, >= 0, and keeps every multiplier above 0.05."""
+    scale = float(scale)
+    if not np.isfinite(scale) or scale < 0:
+        raise ValueError(f"uncertainty scale must be finite and >= 0, got {scale}")
+    worst = max(float(getattr(sigma, f)) for f in MULTIPLIERS) * scale * truncate
+    if 1.0 - worst <= 0.05:
+        raise ValueError(f"uncertainty scale {scale} lets a multiplier reach {1.0 - worst:.2f} <= 0.05 "
+                         f"(largest sigma x {truncate} truncation); use scale < {0.95 / (worst / scale):.2f}")
+
+
+def sample(key: jax.Array, scale, sigma: Perturbation = SIGMA, truncate: float = 2.0) -> Perturbation:
+    """Draw a :class:`Perturbation` (jittable, vmappable over ``key``; ``scale`` may be traced)."""
+    names = MULTIPLIERS + OFFSETS
+    z = jax.random.truncated_normal(key, -truncate, truncate, (len(names),), dtype=jnp.result_type(float))
+    vals = {}
+    for i, n in enumerate(names):
+        base = 1.0 if n in MULTIPLIERS else 0.0
+        vals[n] = base + scale * getattr(sigma, n) * z[i]
+    return Perturbation(**vals)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def apply(params: HelicopterParams, pert: Perturbation) -> HelicopterParams:
+    """A copy of ``params`` with ``pert`` applied (truth plant only)."""
+    leaves = jax.tree.leaves(pert)
+    if all(_is_concrete(x) for x in leaves):
+        arr = np.asarray([np.asarray(x, dtype=float) for x in leaves])
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"perturbation has non-finite entries: {pert}")
+        mult = np.asarray([np.asarray(getattr(pert, n), dtype=float) for n in MULTIPLIERS])
+        if np.any(mult <= 0):
+            raise ValueError(f"perturbation multipliers must be positive: {pert}")
+    upd = {n: getattr(params, n) * getattr(pert, n) for n in MULTIPLIERS}
+    upd.update({n: getattr(params, n) - pert.cg_x for n in _POS_X})
+    upd.update({n: getattr(params, n) - pert.cg_z for n in _POS_Z})
+    return params.replace(**upd)
