@@ -4,6 +4,8 @@
     mpnc fly --controller {lq,lq-heading,sdre,mpnc} [--speed FT_S] [--out DIR] [MPNC options]
     mpnc compare [--controllers sdre,mpnc] [--speed FT_S] [--out DIR] [MPNC options]
     mpnc sweep [--controllers lq,lq-heading,sdre] [--speeds 6:30:2] [--out DIR]
+    mpnc montecarlo --controller C --n N --wind {none,light,moderate,severe}[,...] --uncertainty SCALE
+                    --seed S [--chunk M] [--steps K] --out DIR [MPNC options]
 
 All commands run in float64 (the CLI turns on ``jax_enable_x64`` at start-up).
 """
@@ -222,6 +224,68 @@ def cmd_sweep(a) -> int:
     return 0
 
 
+# --- montecarlo (mpnc_jax.montecarlo) ---------------------------------------------------------
+def _add_montecarlo_parser(sub) -> None:
+    m = sub.add_parser("montecarlo", help="Monte-Carlo flights in wind with plant-parameter uncertainty")
+    # choices = mpnc_jax.montecarlo.MC_CONTROLLERS (not imported here: keeps `mpnc trim` light)
+    m.add_argument("--controller", required=True, choices=["lq", "lq-heading", "sdre", "mpnc-frozen", "mpnc"])
+    m.add_argument("--n", type=int, required=True, help="flights per wind level (> 0)")
+    m.add_argument("--wind", default="none", help="none, light, moderate, severe, or a comma list of levels")
+    m.add_argument("--uncertainty", type=float, default=0.0, help="parameter-uncertainty scale (default 0)")
+    m.add_argument("--chunk", type=int, default=None, help="flights per compiled call (default: all N)")
+    m.add_argument("--steps", type=int, default=None, help="samples per flight (default: the whole test path)")
+    m.add_argument("--speed", type=float, default=20.0, help="target speed, ft/s (default 20)")
+    m.add_argument("--out", required=True, help="directory for montecarlo.json/.csv and plots")
+    _add_mpnc_options(m)
+    m.set_defaults(fn=cmd_montecarlo)
+
+
+def cmd_montecarlo(a) -> int:
+    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
+
+    levels = [w.strip() for w in a.wind.split(",") if w.strip()]
+    bad = [w for w in levels if w not in WIND_LEVELS]
+    if not levels or bad:
+        raise SystemExit(f"mpnc montecarlo: unknown wind level(s) {bad or a.wind!r}; choose from {', '.join(WIND_LEVELS)}")
+    if a.n <= 0:
+        raise SystemExit(f"mpnc montecarlo: --n must be positive, got {a.n}")
+    if a.chunk is not None and not (1 <= a.chunk <= a.n):
+        raise SystemExit(f"mpnc montecarlo: --chunk must lie in [1, N={a.n}], got {a.chunk}")
+    if not math.isfinite(a.uncertainty) or a.uncertainty < 0:
+        raise SystemExit(f"mpnc montecarlo: --uncertainty must be finite and >= 0, got {a.uncertainty}")
+    if a.steps is not None and a.steps < 1:
+        raise SystemExit("mpnc montecarlo: --steps must be >= 1")
+    if a.speed <= 0:
+        raise SystemExit("mpnc montecarlo: --speed must be positive")
+    _x64()
+    from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc, write_outputs
+    from mpnc_jax.scenarios import helicopter_scenario
+
+    sc = helicopter_scenario(a.speed)
+    opts = {k: v for k, v in _mpnc_options(a).items() if k != "seed"}
+    frozen = None
+    if a.controller == "mpnc-frozen":
+        frozen = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, True, **opts)
+    results = {}
+    for w in levels:
+        try:
+            res = run_montecarlo(a.controller, a.n, w, a.uncertainty, a.seed, a.chunk, scenario=sc, n_steps=a.steps,
+                                 mpnc_options=opts, frozen=frozen, progress=True)
+        except ValueError as err:
+            raise SystemExit(f"mpnc montecarlo: {err}") from None
+        results[w] = res
+        s = res.summary
+        print(f"{a.controller} wind={w} uncertainty={a.uncertainty:g}: n={s['n']} crash rate "
+              f"{100 * s['crash_rate']:.1f}% {s['crash_reasons'] or ''}; cost median {s['cost_all']['p50']:.1f} "
+              f"(p5 {s['cost_all']['p5']:.1f}, p95 {s['cost_all']['p95']:.1f}); {res.wall_seconds:.1f} s")
+    meta = {"controller": a.controller, "n": a.n, "wind": levels, "uncertainty": a.uncertainty, "seed": a.seed,
+            "chunk": a.chunk, "steps": a.steps or sc.n_steps, "speed_ftps": a.speed,
+            "mpnc": opts if a.controller.startswith("mpnc") else None}
+    files = write_outputs(a.out, results, meta)
+    print("wrote " + ", ".join(files))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="mpnc", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -251,6 +315,8 @@ def main(argv=None) -> int:
     s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, ft/s (default 6:40:2)")
     s.add_argument("--out", default=None)
     s.set_defaults(fn=cmd_sweep)
+
+    _add_montecarlo_parser(sub)
 
     a = p.parse_args(argv)
     if getattr(a, "alpha", None) is not None and not (0.0 <= a.alpha <= 1.0):

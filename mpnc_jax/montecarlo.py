@@ -244,3 +244,78 @@ def run_montecarlo(controller_name: str, n: int, wind="none", uncertainty: float
         rows.append(r)
     return MonteCarloResult(rows, cat["path_ned_ft"], summary_stats(rows), wall)
 
+
+
+def write_outputs(out_dir: str, results: dict, meta: dict | None = None) -> list[str]:
+    """Write ``montecarlo.json`` (meta, summaries, rows), ``montecarlo.csv`` (rows) and plots.
+
+    ``results``: wind level -> :class:`MonteCarloResult`. Plots: ``mc_cost_hist.png``,
+    ``mc_error_hist.png`` (survivors' rms position error), ``mc_crash_rate.png`` (crash
+    rate against wind level), ``mc_paths.png`` (spaghetti plot, north-east plane).
+    """
+    import csv
+    import json
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out_dir, exist_ok=True)
+    rows = [r for res in results.values() for r in res.rows]
+    files = []
+    p = os.path.join(out_dir, "montecarlo.json")
+    with open(p, "w") as fh:
+        json.dump({"meta": meta or {}, "summary": {w: r.summary for w, r in results.items()},
+                   "wall_seconds": {w: r.wall_seconds for w, r in results.items()}, "rows": rows}, fh, indent=2)
+    files.append(p)
+    p = os.path.join(out_dir, "montecarlo.csv")
+    with open(p, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    files.append(p)
+
+    def hist(key, fname, xlabel, survivors):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for wl, res in results.items():
+            v = np.asarray([r[key] for r in res.rows if not (survivors and r["crashed"])], dtype=float)
+            v = v[np.isfinite(v)]
+            if v.size:
+                ax.hist(v, bins=min(30, max(5, v.size // 3)), alpha=0.5, label=f"{wl} (n={v.size})")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("flights")
+        ax.legend()
+        fig.tight_layout()
+        fp = os.path.join(out_dir, fname)
+        fig.savefig(fp, dpi=110)
+        plt.close(fig)
+        files.append(fp)
+
+    hist("cost", "mc_cost_hist.png", "flight cost (eq. 3, all flights)", False)
+    hist("rms_position_error_ft", "mc_error_hist.png", "rms position error, ft (survivors)", True)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    levels = list(results)
+    ax.bar(levels, [100 * results[w].summary["crash_rate"] for w in levels])
+    ax.set_ylabel("crash rate, %")
+    ax.set_xlabel("wind level")
+    fig.tight_layout()
+    fp = os.path.join(out_dir, "mc_crash_rate.png")
+    fig.savefig(fp, dpi=110)
+    plt.close(fig)
+    files.append(fp)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, (wl, res) in enumerate(results.items()):
+        for j, path in enumerate(res.paths[:200]):
+            ax.plot(path[:, 1], path[:, 0], color=f"C{i}", lw=0.6, alpha=0.4, label=wl if j == 0 else None)
+    ax.set_xlabel("east, ft")
+    ax.set_ylabel("north, ft")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend()
+    fig.tight_layout()
+    fp = os.path.join(out_dir, "mc_paths.png")
+    fig.savefig(fp, dpi=110)
+    plt.close(fig)
+    files.append(fp)
+    return files

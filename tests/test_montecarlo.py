@@ -1,0 +1,113 @@
+"""Monte-Carlo flights: nominal equivalence with fly(), reproducibility, crash bookkeeping, bad input.
+
+All batched runs share one compiled program (LQ, 40 samples, chunks of 4 flights).
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnc_jax.flight import FlightSpec, flight_metrics, fly
+from mpnc_jax.montecarlo import run_montecarlo
+from mpnc_jax.scenarios import helicopter_scenario, make_controller
+from mpnc_jax.systems.helicopter import uncertainty as unc
+from mpnc_jax.systems.helicopter.disturbed import DisturbedHelicopter
+from mpnc_jax.systems.helicopter.params import HelicopterParams
+from mpnc_jax.systems.helicopter.wind import wind_model
+
+N_STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return helicopter_scenario(20.0)
+
+
+def _mc(sc, n, wind, scale, **kw):
+    return run_montecarlo("lq", n, wind, scale, seed=kw.pop("seed", 0), chunk=kw.pop("chunk", min(n, 4)),
+                          scenario=sc, n_steps=N_STEPS, **kw)
+
+
+def test_nominal_batch_equals_plain_flight(sc):
+    # no wind, no uncertainty: every Monte-Carlo flight is the nominal flight of flight.fly
+    res = _mc(sc, 4, "none", 0.0)
+    ctrl = make_controller("lq", sc)
+    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=ctrl, task=sc.task, weights=sc.weights,
+                      monitor=sc.monitor, n_steps=N_STEPS)
+    ref = fly(spec, sc.s0)
+    m = flight_metrics(ref.records, ref.final, sc.plant.dt, sc.plant.u_limits)
+    for r in res.rows:
+        for k in ("cost", "rms_position_error_ft", "max_position_error_ft", "control_effort"):
+            np.testing.assert_allclose(r[k], m[k], rtol=1e-10, err_msg=k)
+        assert r["saturation_time_s"] == pytest.approx(m["saturation_fraction"] * m["flight_time_s"])
+        assert r["crashed"] == m["crashed"] and r["scored_steps"] == m["scored_steps"] == N_STEPS
+    pos = np.asarray(ref.records.x)[::5, 9:12]
+    np.testing.assert_allclose(res.paths[0], pos, rtol=1e-10, atol=1e-9)
+
+
+def test_disturbed_flights_reproducible_and_chunk_independent(sc):
+    a = _mc(sc, 6, "moderate", 1.0, chunk=4)  # two chunks, the second padded
+    b = _mc(sc, 4, "moderate", 1.0)
+    assert len(a.rows) == 6
+    for ra, rb in zip(a.rows[:4], b.rows):
+        for k in ("cost", "rms_position_error_ft", "pert_mass", "pert_cg_x"):
+            assert ra[k] == rb[k], k
+    costs = np.array([r["cost"] for r in a.rows])
+    assert np.all(np.isfinite(costs)) and np.ptp(costs) > 0.01 * costs.mean()  # flights differ
+    masses = np.array([r["pert_mass"] for r in a.rows])
+    assert np.all(np.abs(masses - 1.0) <= 2 * unc.SIGMA.mass + 1e-12) and np.ptp(masses) > 0
+    c = _mc(sc, 4, "moderate", 1.0, seed=1)
+    assert c.rows[0]["cost"] != b.rows[0]["cost"]
+
+
+def test_crashes_are_recorded_not_dropped(sc):
+    # a 250 ft/s side wind (same compiled program: a custom WindModel) throws the helicopter off the path
+    wm = wind_model("severe", airspeed_ftps=20.0, dt=sc.plant.dt, steady_ned=(0.0, 250.0, 0.0))
+    res = _mc(sc, 4, wm, 1.0)
+    assert len(res.rows) == 4
+    crashed = [r for r in res.rows if r["crashed"]]
+    assert crashed, [r["max_position_error_ft"] for r in res.rows]
+    for r in crashed:
+        assert r["crash_code"] != 0 and isinstance(r["crash_reason"], str)
+        assert 0 < r["crash_time_s"] <= N_STEPS * sc.plant.dt and r["scored_steps"] < N_STEPS
+    assert res.summary["crash_rate"] == len(crashed) / 4
+    assert sum(res.summary["crash_reasons"].values()) == len(crashed)
+
+
+def test_bad_input(sc):
+    for kw, msg in [(dict(n=0), "positive"), (dict(n=-3), "positive"), (dict(n=4, chunk=5), "exceed"),
+                    (dict(n=4, wind="gale"), "wind"), (dict(n=4, uncertainty=float("nan")), "finite"),
+                    (dict(n=4, uncertainty=-1.0), ">= 0"), (dict(n=4, uncertainty=10.0), "multiplier")]:
+        args = dict(controller_name="lq", n=4, wind="none", uncertainty=0.0, scenario=sc)
+        args.update(kw)
+        with pytest.raises(ValueError, match=msg):
+            run_montecarlo(**args)
+    with pytest.raises(ValueError, match="controller"):
+        run_montecarlo("pid", 4, scenario=sc)
+
+
+def test_perturbation_apply_and_validation(sc):
+    p = HelicopterParams()
+    pert = unc.Perturbation(mass=1.1, Ixx=0.9, Iyy=1.0, Izz=1.2, lift_slope=0.95, tau_servo=1.5, cg_x=0.5, cg_z=-0.2)
+    q = unc.apply(p, pert)
+    assert q.mass == pytest.approx(1.1 * p.mass) and q.Izz == pytest.approx(1.2 * p.Izz)
+    assert q.lift_slope == pytest.approx(0.95 * p.lift_slope) and q.tau_servo == pytest.approx(1.5 * p.tau_servo)
+    assert q.r_hub_x == pytest.approx(p.r_hub_x - 0.5) and q.r_tr_z == pytest.approx(p.r_tr_z + 0.2)
+    assert q.Ixz == p.Ixz and q.R == p.R
+    with pytest.raises(ValueError, match="non-finite"):
+        unc.apply(p, pert.replace(Iyy=float("nan")))
+    with pytest.raises(ValueError, match="positive"):
+        unc.apply(p, pert.replace(mass=-1.0))
+    # samples respect the truncation and have roughly the documented spread
+    z = jax.vmap(lambda k: unc.sample(k, 1.0))(jax.random.split(jax.random.PRNGKey(0), 4000))
+    m = np.asarray(z.tau_servo)
+    assert np.all(np.abs(m - 1) <= 2 * 0.2 + 1e-12)
+    # std of N(0,1) truncated at +-2 is 0.8796
+    np.testing.assert_allclose(np.std(m), 0.2 * 0.8796, rtol=0.05)
+    # the disturbed plant with nominal params and no wind steps exactly like the nominal plant
+    dp = DisturbedHelicopter(nominal=sc.plant, params=sc.plant.params, wind=wind_model("none"),
+                             key=jax.random.PRNGKey(0))
+    u = jnp.array([0.01, -0.005, 0.002, 0.0])
+    s1 = jax.jit(dp.step)(dp.initial_state(sc.s0), u)
+    np.testing.assert_array_equal(np.asarray(s1[:26]), np.asarray(jax.jit(sc.plant.step)(sc.s0, u)))
+    assert float(s1[-1]) == 1.0
