@@ -64,7 +64,7 @@ def test_one_vs_four_devices_identical(tmp_path):
     assert got["n_dev"] == 4 and len(got["rows"]) == 6
     for r1, r4 in zip(ref.rows, got["rows"]):
         for k in KEYS:
-            # stated tolerance: 1e-12 relative (the per-flight program is the same; XLA may
-            # vectorize a per-device batch of 1 differently from 4); observed: see the report
+            # stated tolerance: 1e-12 relative. Not bitwise: XLA vectorizes a per-device batch of 1
+            # differently from a batch of 4 (reductions, paths); observed max 7e-16 relative (a few ulp)
             np.testing.assert_allclose(r4[k], r1[k], rtol=1e-12, atol=0, err_msg=k)
     np.testing.assert_allclose(np.asarray(got["paths"]), ref.paths, rtol=1e-12, atol=1e-12, equal_nan=True)
