@@ -109,6 +109,9 @@ Z_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 0.3), np.ones(6), E_MAX])
 HELICOPTER_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=1e-4)
 
 
+_OPTIMIZERS: dict = {}
+
+
 def helicopter_mpnc(sc: HelicopterScenario, *, level="3", hidden: int = 200, horizon: int = 25, update: int = 5,
                     epochs: int = 10, alpha: float = 0.7, cost_to_go: bool = True, seed: int = 0,
                     optimizer=None):
@@ -125,7 +128,9 @@ def helicopter_mpnc(sc: HelicopterScenario, *, level="3", hidden: int = 200, hor
 
     del seed
     if optimizer is None:
-        optimizer = delta_bar_delta(**HELICOPTER_DBD)
+        # one instance per process: the optimizer is a static jit argument (hashed by
+        # identity), so a fresh instance per controller would recompile every update
+        optimizer = _OPTIMIZERS.setdefault("dbd", delta_bar_delta(**HELICOPTER_DBD))
     cfg = MPNCConfig(hidden=int(hidden), horizon=int(horizon), update=int(update), epochs=int(epochs),
                      alpha=float(alpha), use_cost_to_go=bool(cost_to_go))
     return MPNCController.create(sc.plant, sc.weights, cfg, strategy=strategy_for_level(level),
