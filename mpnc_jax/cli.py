@@ -281,7 +281,7 @@ def cmd_montecarlo(a) -> int:
     meta = {"controller": a.controller, "n": a.n, "wind": levels, "uncertainty": a.uncertainty, "seed": a.seed,
             "chunk": a.chunk, "steps": a.steps or sc.n_steps, "speed_ftps": a.speed,
             "mpnc": opts if a.controller.startswith("mpnc") else None}
-    files = write_outputs(a.out, results, meta)
+    files = write_outputs(a.out, results, meta, waypoints=sc.task.path.waypoints)
     print("wrote " + ", ".join(files))
     return 0
 

@@ -246,12 +246,13 @@ def run_montecarlo(controller_name: str, n: int, wind="none", uncertainty: float
 
 
 
-def write_outputs(out_dir: str, results: dict, meta: dict | None = None) -> list[str]:
+def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoints=None) -> list[str]:
     """Write ``montecarlo.json`` (meta, summaries, rows), ``montecarlo.csv`` (rows) and plots.
 
     ``results``: wind level -> :class:`MonteCarloResult`. Plots: ``mc_cost_hist.png``,
     ``mc_error_hist.png`` (survivors' rms position error), ``mc_crash_rate.png`` (crash
-    rate against wind level), ``mc_paths.png`` (spaghetti plot, north-east plane).
+    rate against wind level), ``mc_paths.png`` (spaghetti plot, north-east plane, with the
+    path's ``waypoints (W, 3)`` NED ft when given).
     """
     import csv
     import json
@@ -286,7 +287,10 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None) -> list
                 ax.hist(v, bins=min(30, max(5, v.size // 3)), alpha=0.5, label=f"{wl} (n={v.size})")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("flights")
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
+        else:
+            ax.text(0.5, 0.5, "no flights", transform=ax.transAxes, ha="center")
         fig.tight_layout()
         fp = os.path.join(out_dir, fname)
         fig.savefig(fp, dpi=110)
@@ -309,10 +313,13 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None) -> list
     for i, (wl, res) in enumerate(results.items()):
         for j, path in enumerate(res.paths[:200]):
             ax.plot(path[:, 1], path[:, 0], color=f"C{i}", lw=0.6, alpha=0.4, label=wl if j == 0 else None)
+    if waypoints is not None:
+        wp = np.asarray(waypoints)
+        ax.plot(wp[:, 1], wp[:, 0], "k--o", lw=1.0, ms=4, label="waypoints")
     ax.set_xlabel("east, ft")
     ax.set_ylabel("north, ft")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend()
+    ax.legend(loc="upper left")
     fig.tight_layout()
     fp = os.path.join(out_dir, "mc_paths.png")
     fig.savefig(fp, dpi=110)
