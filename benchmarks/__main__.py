@@ -13,6 +13,7 @@ import sys
 
 REGISTRY: dict[str, str] = {
     "riccati": "benchmarks.riccati",
+    "peers": "benchmarks.peers",
     "montecarlo": "benchmarks.montecarlo",
 }
 

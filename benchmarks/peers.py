@@ -1,0 +1,552 @@
+"""Peers side by side (issue 5, item 3): same truth plant, test trajectory, limits, one process.
+
+Rows (20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epochs):
+
+* ``sdre mpnc_jax``: :class:`mpnc_jax.control.feedback.SDREController` flown with
+  :func:`mpnc_jax.flight.fly` (one compiled ``lax.scan``);
+* ``sdre python-control``: :func:`python_control_sdre_flight`, the loop a user would
+  write today (``control.dlqr`` every sample on ``Phi, Gamma`` from
+  ``jax.jit(plant.sdc)``, around ``jax.jit(plant.step)``); ``ratio`` = its wall time /
+  mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
+* ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
+  with the chunked driver (per-update latency);
+* ``nmpc casadi``: :class:`mpnc_jax.baselines.nmpc_casadi.CasadiNMPC` (IPOPT,
+  multiple shooting on the 6DOF design model, horizon 25, solved every sample, warm
+  started) flown closed loop on the truth plant from a Python loop;
+* ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control);
+* ``shooting``: :class:`mpnc_jax.baselines.shooting.ShootingMPC` (control sequence
+  optimized directly, level-1 SDC gradient, same horizon / update / epochs and
+  optimizer family).
+
+Cost is eq. 3 accumulated over the scored samples by the stage cost
+:func:`mpnc_jax.mpnc.cost.stage_cost` (the Python loops call the same function,
+jitted); a crash ends scoring as in :func:`mpnc_jax.flight.fly`. ``update_*_ms`` is
+the wall time of one controller update (MPNC / shooting: one ``plan`` = training
+over the horizon, every 5 samples; NMPC: one solve incl. targets and terminal
+weight, every sample; SDRE: one gain + control, every sample);
+``compute_per_sample_ms`` = flight wall time / samples flown (compile excluded).
+A missing peer package is reported as a skipped row, never a crash.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import statistics
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+try:
+    from benchmarks._common import RowStore
+except ImportError:  # older _common without resumable rows: run each row, store nothing
+    class RowStore:  # noqa: D101 - minimal stand-in with the same run() contract
+        def __init__(self, out, name, **_):
+            del out, name
+
+        def run(self, key, settings, fn):
+            t0 = time.perf_counter()
+            try:
+                row, status = {"key": key, **settings, **fn()}, "ok"
+            except Exception as exc:  # noqa: BLE001 - one failed row must not stop the benchmark
+                row, status = {"key": key, **settings, "error": f"{type(exc).__name__}: {exc}"}, "error"
+            row.update(status=status, row_seconds=time.perf_counter() - t0)
+            return row
+
+        def close(self):
+            pass
+
+QUICK_STEPS = 100
+QUICK_EPOCHS = 2
+#: Tolerance of the python-control vs mpnc_jax SDRE trajectory check: max over the
+#: compared samples of |x_pc - x_jax| / E_MAX (each controller-state component
+#: divided by its tolerated error, scenarios.E_MAX). Both loops solve the same DARE
+#: (scipy/slycot vs the SDA solver, agreeing to ~1e-12 relative) from identical
+#: states, so the difference is rounding amplified by the closed loop.
+MATCH_TOL = 1e-8
+MATCH_SAMPLES = 100
+#: Delta-bar-delta rates for the shooting ablation at ``default_weights()`` (control
+#: change in rad per unit of cost gradient). Chosen by a sweep over one 25-sample
+#: horizon (10 epochs, level-1 gradient) at samples 0, 40, 80, 100 of an SDRE flight,
+#: from zero controls and from the SDRE's controls: initial rates 1e-6 / 2e-6 / 3e-6
+#: lowered every horizon cost (e.g. 998 -> 531 / 478 / 483 at sample 40 from zero),
+#: 5e-6 raised or blew up the cost at 5 of 8, 1e-5 and above at all; 2e-6 with the rate capped
+#: at 4e-6 keeps a factor of about 1.25 from the first divergent setting.
+SHOOTING_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=4e-6)
+
+
+# --------------------------------------------------------------------------- shared loop pieces
+
+
+class _LoopFns:
+    """Jitted pieces a Python-loop flight needs, built once per scenario.
+
+    ``sdc = jax.jit(plant.sdc)``, ``step = jax.jit(plant.step)`` (the same functions
+    mpnc_jax's controllers and flights use), ``measure(s, k) -> (x, e)``,
+    ``score(s_next, k, e, u) -> (stage cost, crash code)`` and
+    ``targets(k) -> (N + 1, 7)`` target rows for the NMPC.
+    """
+
+    _cache: dict = {}
+
+    def __init__(self, sc):
+        from mpnc_jax.mpnc.cost import stage_cost
+
+        plant, task, w, mon = sc.plant, sc.task, sc.weights, sc.monitor
+        self.sdc = jax.jit(plant.sdc)
+        self.step = jax.jit(plant.step)
+
+        def measure(s, k):
+            x = plant.observe(s)
+            return x, task.tracking_error(x, k)
+
+        def score(s_next, k, e, u):
+            x_next = plant.observe(s_next)
+            e_next = task.tracking_error(x_next, k + 1)
+            return stage_cost(plant, w, e, u), mon.check(s_next, x_next, e_next)
+
+        self.measure = jax.jit(measure)
+        self.score = jax.jit(score)
+
+    @classmethod
+    def get(cls, sc):
+        key = id(sc)
+        if key not in cls._cache:
+            cls._cache[key] = (sc, cls(sc))  # keep sc alive so id() stays unique
+        return cls._cache[key][1]
+
+
+def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable | None = None) -> dict:
+    """Fly ``policy`` on the truth plant from a Python loop; score like :func:`mpnc_jax.flight.fly`.
+
+    ``policy(s, x, e, k) -> (u (n_u,) numpy, info dict)``; ``x, e`` numpy. Per sample:
+    ``x, e = measure(s, k)``, ``u = policy(...)``, stage cost of ``(e, u)``,
+    ``s = step(s, u)``, crash check on the new state; the first crash ends the flight
+    (``crash_step`` = the sample index after the crashing step, as in ``fly``).
+    ``warmup()`` (optional) runs before timing (compiles).
+
+    Returns cost, crash fields, wall seconds, per-sample seconds (median, p95), policy
+    seconds per call (median, p95), the trajectory ``x (n, 12)``, errors ``e (n, 12)``, ``u (n, 4)`` and the
+    policy infos.
+    """
+    from mpnc_jax.systems.envelope import CRASH_REASONS
+
+    f = _LoopFns.get(sc)
+    s = sc.s0
+    # compile the jitted pieces outside the timed loop
+    x, e = f.measure(s, 0)
+    jax.block_until_ready(f.score(f.step(s, jnp.zeros(sc.plant.n_u)), 0, e, jnp.zeros(sc.plant.n_u)))
+    jax.block_until_ready(f.sdc(x))
+    if warmup is not None:
+        warmup()
+    cost, code, crash_step = 0.0, 0, -1
+    xs, es, us, infos, per_sample, per_policy = [], [], [], [], [], []
+    t_start = time.perf_counter()
+    for k in range(n_steps):
+        t0 = time.perf_counter()
+        x, e = f.measure(s, k)
+        xn, en = np.asarray(x), np.asarray(e)
+        tp = time.perf_counter()
+        u, info = policy(s, xn, en, k)
+        per_policy.append(time.perf_counter() - tp)
+        uj = jnp.asarray(u)
+        s_next = f.step(s, uj)
+        c, cd = f.score(s_next, k, e, uj)
+        cost += float(c)
+        xs.append(xn)
+        es.append(en)
+        us.append(np.asarray(u))
+        infos.append(info)
+        s = s_next
+        per_sample.append(time.perf_counter() - t0)
+        cd = int(cd)
+        if cd != 0:
+            code, crash_step = cd, k + 1
+            break
+    wall = time.perf_counter() - t_start
+    dt = float(sc.plant.dt)
+    return {
+        "cost": cost,
+        "crashed": code != 0,
+        "crash_code": code,
+        "crash_reason": CRASH_REASONS[code] if code else None,
+        "crash_time_s": crash_step * dt if code else None,
+        "scored_steps": len(xs),
+        "wall_seconds": wall,
+        "per_step_seconds": statistics.median(per_sample),
+        "per_step_p95_seconds": float(np.percentile(per_sample, 95)),
+        "policy_seconds": statistics.median(per_policy),
+        "policy_p95_seconds": float(np.percentile(per_policy, 95)),
+        "x": np.stack(xs),
+        "e": np.stack(es),
+        "u": np.stack(us),
+        "infos": infos,
+    }
+
+
+# --------------------------------------------------------------------------- SDRE peer
+
+
+def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None,
+                               n_compare: int = MATCH_SAMPLES, tol: float = MATCH_TOL, x_scale=None) -> dict:
+    """The SDRE flight as a python-control user writes it today.
+
+    Every sample: ``Phi, Gamma = jax.jit(plant.sdc)(x)`` (the same jitted design model
+    as mpnc_jax's :class:`SDREController`), ``K, _, _ = control.dlqr(Phi, Gamma, Q, R)``,
+    ``u = -K e`` with the task's tracking error, then ``jax.jit(plant.step)`` (the same
+    truth step). Where ``dlqr`` raises (no stabilizing solution) the scenario's hover
+    LQ gain is used, as the SDREController's ``fallback_K``; counted in
+    ``dlqr_failures``.
+
+    Args:
+      sc: :class:`mpnc_jax.scenarios.HelicopterScenario`.
+      n_steps: samples to fly (default ``sc.n_steps``).
+      reference: optional mpnc_jax SDRE flight (a ``FlightResult`` or its ``records``)
+        to check the trajectory against over the first ``n_compare`` samples.
+      tol: the check passes when ``max |x_pc - x_jax| / x_scale <= tol``.
+      x_scale: (n_x,) per-component scale of the check; default ``scenarios.E_MAX``
+        (the helicopter's tolerated errors) when ``n_x == 12``, else ones.
+
+    Returns a dict: ``cost``, ``crashed``, ``crash_code``, ``crash_reason``,
+    ``crash_time_s``, ``scored_steps``, ``wall_seconds``, ``per_step_seconds`` (median,
+    one whole loop iteration), ``per_step_p95_seconds``, ``dlqr_seconds`` (median per
+    call), ``dlqr_fraction`` (share of the loop's wall time in ``dlqr``),
+    ``dlqr_failures``, ``x (n, 12)``, ``u (n, 4)``; with ``reference`` also
+    ``match_samples``, ``match_max_scaled_dx``, ``match_max_du_rad``, ``match_tol``,
+    ``match_ok``. Raises ImportError when python-control is not installed.
+    """
+    import control
+
+    from mpnc_jax.scenarios import E_MAX
+
+    n = sc.n_steps if n_steps is None else int(n_steps)
+    f = _LoopFns.get(sc)
+    Q = np.asarray(sc.weights.Q)
+    R = np.asarray(sc.weights.R)
+    K_fb = np.asarray(sc.lq_gain)
+    stats = {"dlqr": [], "failures": 0}
+
+    def policy(s, x, e, k):
+        Phi, Gamma = f.sdc(jnp.asarray(x))
+        Phi, Gamma = np.asarray(Phi), np.asarray(Gamma)
+        t0 = time.perf_counter()
+        try:
+            K, _, _ = control.dlqr(Phi, Gamma, Q, R)
+            K = np.asarray(K)
+        except Exception:   # noqa: BLE001 - python-control raises ValueError/ArithmeticError/slycot errors
+            K = K_fb
+            stats["failures"] += 1
+        stats["dlqr"].append(time.perf_counter() - t0)
+        return -K @ e, {}
+
+    x0 = np.asarray(sc.plant.observe(sc.s0))
+
+    def warmup():
+        Phi, Gamma = f.sdc(jnp.asarray(x0))
+        control.dlqr(np.asarray(Phi), np.asarray(Gamma), Q, R)
+
+    out = python_loop_flight(sc, policy, n, warmup=warmup)
+    out.pop("infos")
+    out["dlqr_seconds"] = statistics.median(stats["dlqr"])
+    out["dlqr_fraction"] = float(np.sum(stats["dlqr"]) / out["wall_seconds"])
+    out["dlqr_failures"] = stats["failures"]
+    if reference is not None:
+        recs = getattr(reference, "records", reference)
+        m = min(n_compare, out["x"].shape[0], int(np.sum(np.asarray(recs.scored))))
+        if x_scale is None:
+            x_scale = E_MAX if out["x"].shape[1] == len(E_MAX) else np.ones(out["x"].shape[1])
+        dx = np.abs(out["x"][:m] - np.asarray(recs.x)[:m]) / np.asarray(x_scale)
+        du = np.abs(out["u"][:m] - np.asarray(recs.u)[:m])
+        out.update(match_samples=m, match_max_scaled_dx=float(dx.max()), match_max_du_rad=float(du.max()),
+                   match_tol=tol, match_ok=bool(dx.max() <= tol))
+    return out
+
+
+# --------------------------------------------------------------------------- NMPC peer
+
+
+def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max_iter: int = 30,
+                       max_cpu_time: float | None = None, substeps: int = 1) -> dict:
+    """CasADi/IPOPT NMPC (:class:`CasadiNMPC`) flown closed loop on the truth plant.
+
+    ``max_cpu_time`` defaults to the sample time (0.097 s: the real-time budget of a
+    per-sample update; IPOPT measures CPU time of the process). Solved every sample
+    from the measured controller state with the target rows of
+    samples ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution
+    at the measured state (mpnc_jax's jitted ``sdre_gain``). Returns the
+    :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
+    ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
+    (solves not reporting success) and ``statuses`` (count per IPOPT return status).
+    Raises ImportError when casadi is not installed.
+    """
+    from mpnc_jax.baselines.nmpc_casadi import CasadiNMPC
+    from mpnc_jax.control.sdre import sdre_gain
+
+    n = sc.n_steps if n_steps is None else int(n_steps)
+    max_cpu_time = float(sc.plant.dt) if max_cpu_time is None else float(max_cpu_time)
+    t0 = time.perf_counter()
+    nmpc = CasadiNMPC(sc.plant, sc.weights, horizon=horizon, max_iter=max_iter, max_cpu_time=max_cpu_time,
+                      substeps=substeps)
+    build_s = time.perf_counter() - t0
+    path, dt, N = sc.task.path, float(sc.plant.dt), int(horizon)
+
+    @jax.jit
+    def targets(k):
+        t = (k + jnp.arange(N + 1)) * dt
+        pos, vel, psi = jax.vmap(path.target)(t)
+        return jnp.concatenate([pos, vel, psi[:, None]], axis=1)
+
+    P_of = jax.jit(lambda x: sdre_gain(sc.plant.sdc, x, sc.weights.Q, sc.weights.R, discrete=True,
+                                       fallback_K=sc.lq_gain).P)
+
+    def policy(s, x, e, k):
+        T = np.asarray(targets(k))
+        P = np.asarray(P_of(jnp.asarray(x)))
+        return nmpc.solve(x, T, P)
+
+    x0 = np.asarray(sc.plant.observe(sc.s0))
+
+    def warmup():
+        jax.block_until_ready(targets(0))
+        jax.block_until_ready(P_of(jnp.asarray(x0)))
+
+    out = python_loop_flight(sc, policy, n, warmup=warmup)
+    infos = out.pop("infos")
+    secs = [i["seconds"] for i in infos]
+    statuses: dict[str, int] = {}
+    for i in infos:
+        statuses[i["status"]] = statuses.get(i["status"], 0) + 1
+    out.update(build_seconds=build_s, solve_seconds=statistics.median(secs),
+               solve_p95_seconds=float(np.percentile(secs, 95)),
+               iterations_median=float(np.median([i["iterations"] for i in infos])),
+               failures=int(sum(not i["success"] for i in infos)), statuses=statuses)
+    return out
+
+
+# --------------------------------------------------------------------------- toolkit flights
+
+
+def shooting_optimizer():
+    from mpnc_jax.mpnc.optim import delta_bar_delta
+
+    return delta_bar_delta(**SHOOTING_DBD)
+
+
+def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> dict:
+    """Fly a toolkit controller with :func:`mpnc_jax.flight.fly`; metrics + timings."""
+    from mpnc_jax.flight import fly, flight_metrics
+    from mpnc_jax.scenarios import flight_spec
+
+    spec = flight_spec(sc, controller).replace(n_steps=int(n_steps))
+    key = jax.random.PRNGKey(0) if key is None else key
+    res = fly(spec, sc.s0, key, progress=False, jit_whole=not chunked)
+    m = flight_metrics(res.records, res.final, float(sc.plant.dt), sc.plant.u_limits)
+    out = {k: m[k] for k in ("cost", "crashed", "crash_code", "crash_reason", "crash_time_s", "scored_steps",
+                             "rms_position_error_ft")}
+    out["wall_seconds"] = res.wall_seconds
+    out["compile_seconds"] = res.compile_seconds
+    out["compute_per_sample_ms"] = 1e3 * res.wall_seconds / n_steps
+    if res.update_seconds is not None:
+        lat = np.asarray(res.update_seconds)
+        out["update_median_ms"] = 1e3 * float(np.median(lat))
+        out["update_p95_ms"] = 1e3 * float(np.percentile(lat, 95))
+        out["updates"] = int(lat.size)
+        pi = res.plan_info
+        if isinstance(pi, dict) and "train_cost_first" in pi:
+            first = np.asarray(pi["train_cost_first"])
+            last = np.asarray(pi["train_cost_last"])
+            ok = np.isfinite(first) & np.isfinite(last) & (first > 0)
+            # median relative drop of the horizon cost over one update's epochs, over the
+            # updates whose costs are finite (None when there is none, e.g. after a crash)
+            out["train_cost_drop_median"] = float(np.median(1.0 - last[ok] / first[ok])) if ok.any() else None
+            out["train_updates_finite"] = int(ok.sum())
+    return out, res
+
+
+def _loop_row(r: dict) -> dict:
+    """Table row of a :func:`python_loop_flight` result."""
+    row = {k: r[k] for k in ("cost", "crashed", "crash_code", "crash_reason", "crash_time_s", "scored_steps")}
+    row["rms_position_error_ft"] = float(np.sqrt(np.mean(np.sum(r["e"][:, 9:12] ** 2, axis=1))))
+    row["wall_seconds"] = r["wall_seconds"]
+    row["compute_per_sample_ms"] = 1e3 * r["wall_seconds"] / max(r["scored_steps"], 1)
+    row["update_median_ms"] = 1e3 * r["policy_seconds"]
+    row["update_p95_ms"] = 1e3 * r["policy_p95_seconds"]
+    row["updates"] = r["scored_steps"]
+    return row
+
+
+def _missing(module: str, exc: Exception) -> dict:
+    pkg = {"control": "python-control (module control)"}.get(module, module)
+    return {"cost": "skipped", "skipped": f"{pkg} not installed ({exc}); pip install -e '.[peers]'"}
+
+
+def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
+    """Run the peer comparison; ``out`` (from ``--out``) makes rows resumable (``peers.jsonl``).
+
+    Options (after the name): ``--steps N`` (samples to fly, default all or
+    ``QUICK_STEPS`` with ``--quick``), ``--epochs E``, ``--only a,b`` (row keys:
+    sdre-jax, sdre-control, mpnc, nmpc, pure-net, pure-net-slow (full mode only
+    unless named), shooting; ``shooting-exact``, the shooting ablation with the exact
+    gradient, runs only when named here).
+    """
+    from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient, ShootingMPC
+    from mpnc_jax.mpnc.optim import delta_bar_delta
+    from mpnc_jax.scenarios import HELICOPTER_DBD, helicopter_mpnc, helicopter_scenario, make_controller
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks peers")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--only", default=None)
+    opts = ap.parse_args(argv or [])
+
+    t0 = time.perf_counter()
+    sc = helicopter_scenario(20.0)
+    setup_s = time.perf_counter() - t0
+    n = opts.steps or (min(QUICK_STEPS, sc.n_steps) if quick else sc.n_steps)
+    epochs = opts.epochs or (QUICK_EPOCHS if quick else 10)
+    only = set(opts.only.split(",")) if opts.only else None
+    store = RowStore(out, "peers")
+    base = {"speed_ftps": 20.0, "samples": n, "horizon": 25, "update": 5, "epochs": epochs}
+    rows: list[dict] = []
+    held: dict[str, Any] = {}
+
+    def want(key):
+        return only is None or key in only
+
+    def add(name, settings, fn, needs: str | None = None):
+        """Run (or resume) one row; a missing peer package gives a skipped row, not stored."""
+        if needs is not None:
+            try:
+                importlib.import_module(needs)
+            except ImportError as exc:
+                rows.append({"row": name, **settings, **_missing(needs, exc), "status": "skipped"})
+                return
+        # row keys carry samples and epochs: quick and full rows in one --out never mix on resume
+        rows.append(store.run(f"{name}:n{n}:e{epochs}", {"row": name, **settings}, fn))
+
+    # ---- SDRE: mpnc_jax vs python-control
+    def sdre_jax():
+        r, res = toolkit_flight(sc, make_controller("sdre", sc), n, chunked=False)
+        held["sdre_res"] = res
+        r["update_median_ms"] = r["compute_per_sample_ms"]
+        r["updates"] = n
+        return r
+
+    if want("sdre-jax"):
+        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **base, "update": 1, "epochs": 0},
+            sdre_jax)
+
+    def sdre_control():
+        if "sdre_res" not in held:   # resumed run: fly the reference again for the match check
+            held["sdre_res"] = toolkit_flight(sc, make_controller("sdre", sc), n, chunked=False)[1]
+        r = python_control_sdre_flight(sc, n, reference=held["sdre_res"])
+        row = _loop_row(r)
+        row.update({k: r[k] for k in ("dlqr_seconds", "dlqr_fraction", "dlqr_failures", "match_samples",
+                                      "match_max_scaled_dx", "match_max_du_rad", "match_tol", "match_ok")})
+        jax_wall = held["sdre_res"].wall_seconds
+        row["ratio"] = r["wall_seconds"] / jax_wall
+        return row
+
+    if want("sdre-control"):
+        add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **base, "update": 1,
+                             "epochs": 0}, sdre_control, needs="control")
+
+    # ---- MPNC level 3, paper settings
+    # one optimizer object for both MPNC rows: it is a static field of the controller,
+    # so sharing it lets the alpha = 1 flight reuse the compiled update (alpha is a leaf)
+    mpnc_opt = delta_bar_delta(**HELICOPTER_DBD)
+
+    def mpnc():
+        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, optimizer=mpnc_opt), n, chunked=True)
+        return r
+
+    if want("mpnc"):
+        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **base, "alpha": 0.7}, mpnc)
+
+    # ---- CasADi NMPC
+    def nmpc():
+        r = casadi_nmpc_flight(sc, n, horizon=25)
+        row = _loop_row(r)
+        row.update({k: r[k] for k in ("build_seconds", "iterations_median", "failures")})
+        row["solve_median_ms"] = 1e3 * r["solve_seconds"]
+        row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
+        row["ipopt_statuses"] = r["statuses"]
+        return row
+
+    if want("nmpc"):
+        add("nmpc", {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting (6DOF design model)", **base,
+                     "update": 1, "epochs": 0, "ipopt_max_iter": 30, "ipopt_max_cpu_time_s": float(sc.plant.dt),
+                     "rk4_substeps": 1}, nmpc, needs="casadi")
+
+    # ---- ablations
+    def pure_net():
+        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, alpha=1.0,
+                                                  optimizer=mpnc_opt), n, chunked=True)
+        return r
+
+    if want("pure-net"):
+        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **base, "alpha": 1.0}, pure_net)
+
+    # the paper's rates were chosen with the SDRE term in the loop; without it the first
+    # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
+    slow = {k: (v / 10 if k in ("learning_rate", "kappa", "max_rate") else v) for k, v in HELICOPTER_DBD.items()}
+
+    def pure_net_slow():
+        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, alpha=1.0,
+                                                  optimizer=delta_bar_delta(**slow)), n, chunked=True)
+        return r
+
+    if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
+        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **base,
+                              "alpha": 1.0, "learning_rate": slow["learning_rate"]}, pure_net_slow)
+
+    def shooting():
+        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, gradient=SDCGradient(),
+                                  optimizer=shooting_optimizer(), fallback_K=sc.lq_gain)
+        r, _ = toolkit_flight(sc, ctrl, n, chunked=True)
+        return r
+
+    if want("shooting"):
+        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **base}, shooting)
+
+    def shooting_exact():
+        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, gradient=ExactGradient(),
+                                  optimizer=shooting_optimizer(), fallback_K=sc.lq_gain)
+        r, _ = toolkit_flight(sc, ctrl, n, chunked=True)
+        return r
+
+    if only is not None and "shooting-exact" in only:   # opt-in: long compile
+        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **base}, shooting_exact)
+    store.close()
+
+    by = {r["row"]: r for r in rows}
+    notes = [f"scenario set-up (hover trim + linearization, cached per process) {setup_s:.1f} s; "
+             f"{n} samples of 0.097 s ({n * 0.097:.1f} s of flight); target speed 20 ft/s"]
+    for r in rows:
+        if r.get("skipped"):
+            notes.append(f"SKIPPED {r['row']}: {r['skipped']}")
+        if r.get("status") == "error":
+            notes.append(f"ERROR {r['row']}: {r.get('error')}")
+    sc_row = by.get("sdre-control", {})
+    if "match_ok" in sc_row:
+        notes.append(f"python-control vs mpnc_jax SDRE trajectory over the first {sc_row['match_samples']} samples: "
+                     f"max |dx|/E_MAX = {sc_row['match_max_scaled_dx']:.2e} (tol {sc_row['match_tol']:.0e}, "
+                     f"{'ok' if sc_row['match_ok'] else 'FAILED'}), max |du| = {sc_row['match_max_du_rad']:.2e} rad; "
+                     f"dlqr {1e3 * sc_row['dlqr_seconds']:.2f} ms per call, {100 * sc_row['dlqr_fraction']:.0f}% "
+                     f"of the loop, {sc_row['dlqr_failures']} fallbacks")
+    nm = by.get("nmpc", {})
+    if "solve_median_ms" in nm:
+        notes.append(f"NMPC: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 per "
+                     f"solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of {nm['updates']} "
+                     f"solves not successful (statuses {nm['ipopt_statuses']}); build {nm['build_seconds']:.1f} s. "
+                     "Terminal weight = SDRE P at the measured state; yaw error unwrapped once per solve; "
+                     "hard control bounds (no R_sat term needed)")
+    notes.append("update_*_ms: MPNC/pure-net/shooting one training update (every 5 samples); NMPC one solve "
+                 "incl. targets + P (every sample); SDRE rows per-sample control time. ratio: python-control "
+                 "loop wall / mpnc_jax SDRE flight wall (compile excluded from both)")
+    columns = ["row", "method", "impl", "samples", "cost", "crashed", "crash_time_s", "crash_reason",
+               "update_median_ms", "update_p95_ms", "updates", "compute_per_sample_ms", "wall_seconds",
+               "compile_seconds", "ratio", "status"]
+    return {"rows": rows, "columns": columns, "notes": notes}

@@ -1,0 +1,239 @@
+"""Peers and ablations: CasADi design model, python-control SDRE loop, shooting MPC.
+
+References: ``design.drift6`` / ``design.sdc_A`` (the library's own 6DOF model,
+itself tested against the 6DOF equations) for the CasADi symbolics; a plain RK4 of
+``drift6 + B_r u`` for the CasADi discretization; mpnc_jax's SDREController flight
+for the python-control loop (same DARE, independent solver); central finite
+differences for the shooting gradient. The helicopter scenario (trim) is too slow
+for this file's budget, so the loop and shooting tests fly the pendulum plant; the
+benchmark (``python -m benchmarks peers``) runs the helicopter check.
+"""
+from __future__ import annotations
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient, ShootingMPC
+from mpnc_jax.control.feedback import SDREController, design_lq_gain
+from mpnc_jax.flight import FlightSpec, fly
+from mpnc_jax.mpnc.cost import CostWeights
+from mpnc_jax.mpnc.optim import delta_bar_delta
+from mpnc_jax.systems.base import SetpointTask
+from mpnc_jax.systems.envelope import CrashMonitor
+from mpnc_jax.systems.helicopter import design
+from mpnc_jax.systems.helicopter.params import HelicopterParams
+from mpnc_jax.systems.pendulum import Pendulum
+
+# state scales for random helicopter states (controller order u w q theta v p phi r psi x y z)
+X_SCALE = np.array([30.0, 8.0, 0.4, 0.5, 10.0, 0.4, 0.6, 0.4, 4.0, 200.0, 200.0, 200.0])
+
+
+def _random_states(n, seed=0):
+    return np.random.default_rng(seed).normal(size=(n, 12)) * X_SCALE
+
+
+# --------------------------------------------------------------------------- CasADi model
+
+
+@pytest.fixture(scope="module")
+def casadi_model():
+    pytest.importorskip("casadi")
+    from mpnc_jax.baselines import nmpc_casadi
+
+    params = HelicopterParams()
+    B_r = np.random.default_rng(3).normal(size=(12, 4)) * 2.0
+    return params, B_r, nmpc_casadi
+
+
+def test_casadi_drift_matches_drift6_and_sdc(casadi_model):
+    params, _, nc = casadi_model
+    f = nc.casadi_drift(params)
+    for x in _random_states(20):
+        got = np.asarray(f(x)).ravel()
+        ref = np.asarray(design.drift6(params, jnp.asarray(x)))
+        sdc = np.asarray(design.sdc_A(params, jnp.asarray(x)) @ jnp.asarray(x))
+        scale = 1.0 + np.abs(ref)
+        np.testing.assert_array_less(np.abs(got - ref) / scale, 1e-12)
+        np.testing.assert_array_less(np.abs(got - sdc) / scale, 1e-12)
+
+
+def test_casadi_dynamics_and_rk4(casadi_model):
+    params, B_r, nc = casadi_model
+    f = nc.casadi_dynamics(params, B_r)
+    dt = 0.097
+    F = nc.rk4_map(f, dt, substeps=2)
+    rng = np.random.default_rng(4)
+
+    def fj(x, u):
+        return design.drift6(params, x) + jnp.asarray(B_r) @ u
+
+    for x in _random_states(5, seed=1):
+        u = rng.normal(size=4) * 0.05
+        ref = np.asarray(fj(jnp.asarray(x), jnp.asarray(u)))
+        np.testing.assert_allclose(np.asarray(f(x, u)).ravel(), ref, rtol=1e-12, atol=1e-10)
+        # independent RK4 (2 substeps) of the JAX model
+        y, h = jnp.asarray(x), dt / 2
+        for _ in range(2):
+            k1 = fj(y, u)
+            k2 = fj(y + 0.5 * h * k1, u)
+            k3 = fj(y + 0.5 * h * k2, u)
+            k4 = fj(y + h * k3, u)
+            y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        np.testing.assert_allclose(np.asarray(F(x, u)).ravel(), np.asarray(y), rtol=1e-11, atol=1e-9)
+
+
+def test_casadi_desired_state_matches_reference(casadi_model):
+    """The NLP's symbolic eq. 14 equals mpnc_jax.reference.desired_state."""
+    import casadi as ca
+
+    from mpnc_jax.reference import desired_state
+
+    _, _, nc = casadi_model
+    X = ca.SX.sym("X", 12)
+    T = ca.SX.sym("T", nc.TARGET_WIDTH)
+    fn = ca.Function("xd", [X, T], [nc._desired(ca, X, T, 0.08, -0.035)])
+    rng = np.random.default_rng(5)
+    for x in _random_states(5, seed=2):
+        tgt = np.concatenate([rng.normal(size=3) * 100, rng.normal(size=3) * 20, rng.normal(size=1)])
+        ref = desired_state(jnp.asarray(x), (jnp.asarray(tgt[:3]), jnp.asarray(tgt[3:6]), jnp.asarray(tgt[6])),
+                            (0.08, -0.035))
+        np.testing.assert_allclose(np.asarray(fn(x, tgt)).ravel(), np.asarray(ref), rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- pendulum set-up
+
+
+@pytest.fixture(scope="module")
+def pendulum_sc():
+    """A scenario-shaped bundle (the fields the peers' loops read) around the pendulum."""
+    p = Pendulum()
+    w = CostWeights.create(jnp.diag(jnp.array([10.0, 1.0])), jnp.eye(1) * 0.1, jnp.eye(1) * 10.0)
+    K = design_lq_gain(p, jnp.zeros(2), w.Q, w.R)
+    return types.SimpleNamespace(plant=p, task=SetpointTask(x_ref=jnp.zeros(2)), weights=w, monitor=CrashMonitor(),
+                                 s0=jnp.array([0.9, 0.0]), n_steps=100, lq_gain=K)
+
+
+def test_python_control_loop_matches_sdre_controller(pendulum_sc):
+    pytest.importorskip("control")
+    from benchmarks.peers import python_control_sdre_flight
+
+    sc = pendulum_sc
+    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=SDREController(Q=sc.weights.Q, R=sc.weights.R,
+                      fallback_K=sc.lq_gain), task=sc.task, weights=sc.weights, monitor=sc.monitor, n_steps=sc.n_steps)
+    ref = fly(spec, sc.s0)
+    out = python_control_sdre_flight(sc, reference=ref, n_compare=40, tol=1e-9)
+    assert out["scored_steps"] == sc.n_steps and not out["crashed"]
+    assert out["match_samples"] == 40
+    # same DARE from the same states: agreement to rounding (unscaled rad, rad/s)
+    assert out["match_ok"], out["match_max_scaled_dx"]
+    np.testing.assert_allclose(out["u"], np.asarray(ref.records.u)[: sc.n_steps], atol=1e-8)
+    np.testing.assert_allclose(out["cost"], float(np.sum(np.asarray(ref.records.cost))), rtol=1e-9)
+    # and the regulated pendulum came close to upright (the flight did something)
+    assert abs(out["x"][-1, 0]) < 0.05 < abs(out["x"][0, 0])
+
+
+# --------------------------------------------------------------------------- shooting MPC
+
+
+def _shooting(sc, gradient, epochs=12, horizon=20, update=4, lr=0.05):
+    opt = delta_bar_delta(learning_rate=lr, kappa=lr / 10, max_rate=10 * lr)
+    return ShootingMPC.create(sc.weights, horizon=horizon, update=update, epochs=epochs, gradient=gradient,
+                              optimizer=opt, fallback_K=sc.lq_gain)
+
+
+def test_shooting_exact_gradient_matches_finite_differences(pendulum_sc):
+    sc = pendulum_sc
+    ctrl = _shooting(sc, ExactGradient(), horizon=8)
+    U = jnp.asarray(np.random.default_rng(0).normal(size=(8, 1)))
+    J = lambda U: ctrl.horizon_cost(sc.plant, sc.task, U, sc.s0, 0)  # noqa: E731
+    g = np.asarray(jax.jit(jax.grad(J))(U))
+    Jj = jax.jit(J)
+    h = 1e-6
+    fd = np.zeros_like(g)
+    for i in range(8):
+        dU = jnp.zeros_like(U).at[i, 0].set(h)
+        fd[i, 0] = (float(Jj(U + dU)) - float(Jj(U - dU))) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("gradient", [ExactGradient(), SDCGradient()], ids=["exact", "sdc"])
+def test_shooting_reduces_horizon_cost(pendulum_sc, gradient):
+    sc = pendulum_sc
+    ctrl = _shooting(sc, gradient)
+    U0 = jnp.zeros((ctrl.horizon, 1))
+    U, Js, ok = jax.jit(ctrl.optimize)(sc.plant, sc.task, U0, sc.s0, 0)
+    Js = np.asarray(Js)
+    J_end = float(ctrl.horizon_cost(sc.plant, sc.task, U, sc.s0, 0))
+    assert bool(np.all(np.asarray(ok)))
+    assert J_end < 0.5 * Js[0], (Js, J_end)
+
+
+def test_shooting_flies_through_fly_and_beats_doing_nothing(pendulum_sc):
+    sc = pendulum_sc
+    ctrl = _shooting(sc, SDCGradient())
+    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=ctrl, task=sc.task, weights=sc.weights,
+                      monitor=sc.monitor, n_steps=sc.n_steps)
+    res = fly(spec, sc.s0, progress=False, jit_whole=False)
+    assert res.update_seconds.shape == (spec.n_chunks,)
+    cost = float(np.sum(np.asarray(res.records.cost)))
+    # zero control from 0.9 rad: the inverted pendulum falls; accumulate its cost
+    s, zero_cost = sc.s0, 0.0
+    for _ in range(sc.n_steps):
+        zero_cost += float(s @ sc.weights.Q @ s)
+        s = sc.plant.step(s, jnp.zeros(1))
+    assert cost < 0.2 * zero_cost, (cost, zero_cost)
+    # warm start: updates after the first start from the shifted plan and end lower
+    first = np.asarray(res.plan_info["train_cost_first"])
+    last = np.asarray(res.plan_info["train_cost_last"])
+    assert np.all(last[1:] <= first[1:] + 1e-9)
+    assert abs(float(res.records.x[-1, 0])) < abs(float(sc.s0[0]))
+
+
+def test_casadi_nmpc_solution_is_consistent(casadi_model):
+    """NLP wiring: the returned plan obeys the RK4 model, its cost re-evaluated with
+    mpnc_jax.reference equals IPOPT's, bounds hold, and it beats zero control."""
+    from mpnc_jax.reference import desired_state, tracking_error
+
+    params, B_r, nc = casadi_model
+    N, dt = 10, 0.097
+    lim = np.deg2rad([20.0, 20.0, 20.0, 45.0])
+    plant = types.SimpleNamespace(params=params, B_r=B_r, dt=dt, u_trim=np.deg2rad([15.0, 0.0, 0.0, 40.0]),
+                                  u_limits=lim, trim_attitude=np.array([0.05, -0.03]))
+    w = CostWeights.create(jnp.diag(jnp.asarray(1.0 / X_SCALE ** 2)), jnp.eye(4) * 10.0)
+    P = np.diag(2.0 / X_SCALE ** 2)
+    nmpc = nc.CasadiNMPC(plant, w, horizon=N, max_iter=200, max_cpu_time=30.0, tol=1e-10)
+    x0 = np.zeros(12)
+    x0[3], x0[6] = 0.05, -0.03
+    T = np.zeros((N + 1, 7))
+    T[:, 0] = 20.0 + np.arange(N + 1)  # target 20 ft ahead, moving north at ~10 ft/s
+    T[:, 3] = 1.0 / dt
+    T[:, 6] = 2 * np.pi + 0.1   # yaw 0.1 rad, one turn away: the solve unwraps it
+    u0, info = nmpc.solve(x0, T, P)
+    assert info["success"], info["status"]
+    X, U = info["X"], info["U"]
+    F = nc.rk4_map(nc.casadi_dynamics(params, B_r), dt)
+    for j in range(N):
+        np.testing.assert_allclose(np.asarray(F(X[j], U[j])).ravel(), X[j + 1], atol=1e-7)
+    assert np.all(np.abs(U + plant.u_trim) <= lim + 1e-8)
+    np.testing.assert_allclose(u0, U[0])
+
+    def cost(X, U):
+        J = 0.0
+        for j in range(N + 1):
+            tgt = (jnp.asarray(T[j, :3]), jnp.asarray(T[j, 3:6]), jnp.asarray(T[j, 6]))
+            e = np.asarray(tracking_error(jnp.asarray(X[j]), desired_state(jnp.asarray(X[j]), tgt, (0.05, -0.03))))
+            J += e @ (P if j == N else np.asarray(w.Q)) @ e + (U[j] @ np.asarray(w.R) @ U[j] if j < N else 0.0)
+        return J
+
+    np.testing.assert_allclose(cost(X, U), info["cost"], rtol=1e-6)
+    Xz = [x0]
+    for j in range(N):
+        Xz.append(np.asarray(F(Xz[-1], np.zeros(4))).ravel())
+    # the optimum beats the feasible zero-control plan (most of the 20 ft error cannot
+    # be removed within 1 s, so the margin is small but well above the tolerance)
+    assert info["cost"] < 0.99 * cost(np.stack(Xz), np.zeros((N, 4)))
+    assert np.abs(U).max() > 1e-3   # it actually moved the controls
