@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import sys
 
 REGISTRY: dict[str, str] = {
     "riccati": "benchmarks.riccati",
-    "peers": "benchmarks.peers",
     "montecarlo": "benchmarks.montecarlo",
+    "flight": "benchmarks.flight",
+    "mpnc": "benchmarks.mpnc",
+    "levels": "benchmarks.levels",
+    "grid": "benchmarks.grid",
+    "peers": "benchmarks.peers",
 }
 
 
@@ -23,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("name", choices=sorted(REGISTRY), help="benchmark to run")
     parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     parser.add_argument("--out", default=None, help="directory for <name>.json and <name>.csv")
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
 
     import mpnc_jax
 
@@ -31,7 +36,17 @@ def main(argv=None) -> int:
     from benchmarks import _common
 
     module = importlib.import_module(REGISTRY[args.name])
-    report = module.run(quick=args.quick)
+    # Benchmarks whose run() takes ``out`` / ``argv`` get the output directory (rows
+    # written as they complete, resume) and their own options (e.g. --steps).
+    params = inspect.signature(module.run).parameters
+    kwargs = {}
+    if "out" in params:
+        kwargs["out"] = args.out
+    if "argv" in params:
+        kwargs["argv"] = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    report = module.run(quick=args.quick, **kwargs)
     report["benchmark"] = args.name
     report["quick"] = args.quick
     report["machine"] = _common.machine_info()

@@ -1,0 +1,194 @@
+"""Flight benchmark (issue 3, item 9): truth-model step, one SDRE flight, a vmapped batch, the peer.
+
+Measured in one process, on the paper's test path at 20 ft/s (450 samples of 0.097 s):
+
+* truth step: ``jax.jit(plant.step)`` (26 states, 2 RK4 substeps), median per call
+  over many calls (dispatch overhead included; it is what a Python loop pays);
+* one SDRE flight: :func:`mpnc_jax.flight.fly` with the whole flight as one compiled
+  ``lax.scan`` (``jit_whole``); compile time from the first call, run time the
+  median of later calls (compiled program reused);
+* a vmapped batch of ``B`` flights (64; 8 in quick mode): the same SDRE controller
+  (designed on the nominal plant) flying truth plants whose mass is perturbed
+  uniformly in +-10% (nominal inertia), one ``jit(vmap(fly_scan))`` program;
+  per-flight cost = batch time / B, against the single flight;
+* the python-control peer: ``benchmarks.peers.python_control_sdre_flight(sc)`` if
+  that module provides it (written by the peers benchmark), the same SDRE flight
+  as a Python loop calling ``control.dlqr`` each step around our jitted step;
+  skipped with a note otherwise;
+* memory: XLA memory analysis of the compiled single and batch programs, and the
+  process peak RSS.
+
+Goals (issue 3): one SDRE flight < 0.25 s; >= 5x faster than the python-control
+loop; vmapped batch >= 10x cheaper per flight than a single flight.
+
+Options: ``--steps N`` (fly the first N samples), ``--batch B``, ``--repeats R``.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import RowStore, peak_rss_mb, time_fn, xla_cost, xla_memory_mb
+
+
+def _spec(sc, steps):
+    from mpnc_jax.scenarios import flight_spec, make_controller
+
+    spec = flight_spec(sc, make_controller("sdre", sc))
+    if steps is not None:
+        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
+    return spec
+
+
+def step_row(sc, number: int, repeats: int) -> dict:
+    p = sc.plant
+    u0 = jnp.zeros(p.n_u, sc.s0.dtype)
+    step = jax.jit(p.step)
+    t = time_fn(step, sc.s0, u0, repeats=repeats, number=number)
+    c = step.lower(sc.s0, u0).compile()
+    fl = xla_cost(c)
+    return {"median_s": t["median_s"], "p95_s": t["p95_s"], "compile_s": t["first_s"],
+            "per_flight_s": t["median_s"], "xla_flops": fl["flops"], "xla_transcendentals": fl["transcendentals"],
+            "calls": number * repeats}
+
+
+def single_row(sc, steps, repeats: int) -> dict:
+    from mpnc_jax.flight import flight_metrics, fly, fly_scan
+
+    spec = _spec(sc, steps)
+    first = fly(spec, sc.s0)
+    runs = [fly(spec, sc.s0).wall_seconds for _ in range(repeats)]
+    m = flight_metrics(first.records, first.final, sc.plant.dt, sc.plant.u_limits)
+    compiled = jax.jit(fly_scan).lower(spec, sc.s0, jax.random.PRNGKey(0)).compile()
+    med = statistics.median(runs)
+    return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": first.compile_seconds,
+            "per_flight_s": med, "n_steps": spec.n_steps, "cost": m["cost"], "crashed": m["crashed"],
+            "xla_mem_mb": xla_memory_mb(compiled).get("total_mb", float("nan")),
+            "real_time_factor": spec.n_steps * sc.plant.dt / med}
+
+
+def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
+    from mpnc_jax.flight import fly_scan
+
+    spec = _spec(sc, steps)
+    rng = np.random.default_rng(seed)
+    m0 = float(sc.plant.params.mass)
+    masses = jnp.asarray(m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch)))
+    key = jax.random.PRNGKey(0)
+
+    def one(mass):
+        truth = spec.truth.replace(params=spec.truth.params.replace(mass=mass))
+        recs, _, final = fly_scan(spec.replace(truth=truth), sc.s0, key)
+        return jnp.sum(recs.cost), final.code
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(one)).lower(masses).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(masses))   # warm-up run
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        costs, codes = jax.block_until_ready(compiled(masses))
+        runs.append(time.perf_counter() - t0)
+    med = statistics.median(runs)
+    codes = np.asarray(codes)
+    return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": compile_s,
+            "per_flight_s": med / batch, "batch": batch, "n_steps": spec.n_steps,
+            "cost": float(np.median(np.asarray(costs))), "crashed_count": int((codes != 0).sum()),
+            "xla_mem_mb": xla_memory_mb(compiled).get("total_mb", float("nan"))}
+
+
+def peer_row(sc, steps) -> dict:
+    """The python-control loop from ``benchmarks.peers`` (ImportError if absent)."""
+    import inspect
+
+    from benchmarks.peers import python_control_sdre_flight  # noqa: PLC0415 - optional peer
+
+    kw = {}
+    params = inspect.signature(python_control_sdre_flight).parameters
+    if "steps" in params:
+        kw["steps"] = steps
+    elif "n_steps" in params:
+        kw["n_steps"] = steps
+    res = python_control_sdre_flight(sc, **kw)
+    if isinstance(res, dict):
+        wall = next((float(res[k]) for k in ("run_seconds", "wall_seconds", "seconds", "median_s") if k in res), None)
+        if wall is None:
+            raise ValueError(f"python_control_sdre_flight returned no wall time: keys {sorted(res)}")
+        row = {"median_s": wall, "per_flight_s": wall}
+        for k in ("cost", "crashed", "n_steps"):
+            if k in res:
+                row[k] = res[k]
+        return row
+    wall = float(res)
+    return {"median_s": wall, "per_flight_s": wall}
+
+
+def run(quick: bool = False, out=None, argv=()) -> dict:
+    p = argparse.ArgumentParser(prog="python -m benchmarks flight")
+    p.add_argument("--steps", type=int, default=20 if quick else None)
+    p.add_argument("--batch", type=int, default=8 if quick else 64)
+    p.add_argument("--repeats", type=int, default=2 if quick else 5)
+    a = p.parse_args(list(argv))
+    from mpnc_jax.scenarios import helicopter_scenario
+
+    sc = helicopter_scenario(20.0)
+    steps_s = a.steps if a.steps is not None else "all"
+    base = {"speed_ftps": 20.0, "steps": steps_s}
+    store = RowStore(out, "flight", progress_desc="flight", total=4)
+    number = 20 if quick else 500
+    r_step = store.run(f"truth step|{steps_s}", {"task": "truth step jit(plant.step)", **base},
+                       lambda: step_row(sc, number, a.repeats if quick else 7))
+    r_one = store.run(f"sdre single|{steps_s}", {"task": "SDRE flight jit(fly_scan)", **base},
+                      lambda: single_row(sc, a.steps, a.repeats))
+    r_batch = store.run(f"sdre batch|{steps_s}|{a.batch}",
+                        {"task": f"SDRE batch jit(vmap(fly_scan)) B={a.batch}", **base},
+                        lambda: batch_row(sc, a.steps, a.batch, a.repeats))
+    notes = []
+    try:
+        import benchmarks.peers as _peers
+
+        has_peer = hasattr(_peers, "python_control_sdre_flight")
+        why = "benchmarks.peers has no python_control_sdre_flight"
+    except ImportError as exc:
+        has_peer, why = False, f"benchmarks.peers not importable ({exc})"
+    if has_peer:
+        r_peer = store.run(f"peer python-control|{steps_s}",
+                           {"task": "python-control loop (control.dlqr per step)", **base},
+                           lambda: peer_row(sc, a.steps))
+    else:
+        r_peer = {"task": "python-control loop (control.dlqr per step)", "status": "skipped", "error": why, **base}
+        notes.append(f"python-control peer skipped: {why}")
+    store.close()
+    rows = [r_step, r_one, r_batch, r_peer]
+    one = r_one.get("median_s") if r_one.get("status") == "ok" else None
+    if one:
+        r_one["goal"], r_one["met"] = "single flight < 0.25 s", one < 0.25
+        r_one["ratio"] = 1.0
+        if r_batch.get("status") == "ok":
+            ratio = one / r_batch["per_flight_s"]
+            r_batch["ratio"], r_batch["goal"], r_batch["met"] = ratio, "single / per-flight >= 10", ratio >= 10
+        if r_peer.get("status") == "ok":
+            ratio = r_peer["median_s"] / one
+            r_peer["ratio"], r_peer["goal"], r_peer["met"] = ratio, "peer / ours >= 5", ratio >= 5
+    if r_step.get("status") == "ok":
+        r_step["median_us"] = r_step["median_s"] * 1e6
+        n = r_one.get("n_steps") or 450
+        notes.append(f"truth step {r_step['median_s'] * 1e6:.1f} us per jitted call (dispatch included); "
+                     f"x {n} steps = {r_step['median_s'] * n:.3f} s of pure stepping from Python; XLA flops per "
+                     f"step {r_step['xla_flops']:.0f} (+{r_step['xla_transcendentals']:.0f} transcendentals).")
+    notes += [
+        f"{'QUICK: first ' + str(a.steps) + ' samples only' if quick else 'full test path'}; timings median of "
+        f"{a.repeats} runs after a compiling one; ratio column: single / per-flight for the batch, peer / ours "
+        "for the peer.",
+        f"batch: B={a.batch} truth plants with mass perturbed in +-10% (SDRE designed on the nominal plant).",
+        f"peak RSS {peak_rss_mb():.0f} MiB; CPU shared with other sessions (load average in each row).",
+    ]
+    columns = ["task", "status", "median_s", "p95_s", "per_flight_s", "compile_s", "ratio", "goal", "met",
+               "cost", "xla_mem_mb"]
+    return {"rows": rows, "columns": columns, "notes": notes}

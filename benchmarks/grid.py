@@ -1,0 +1,106 @@
+"""Table 2 on our plant: MPNC cost over network size x horizon/update x cost-to-go, level 3.
+
+Grid (the paper's): 50 and 200 hidden neurons x horizon/update 10/2, 25/5, 50/10 x
+with and without the SDRE cost-to-go (eq. 10), 10 epochs per horizon, level 3,
+the 20 ft/s test path; plus the SDRE-alone row. An entry whose flight crashes or
+leaves the model's envelope is kept and shown as such (reason and time; its cost
+then covers only the samples before the crash), never dropped.
+
+Options: ``--hidden 50,200`` ``--hu 10/2,25/5,50/10`` ``--phi on,off`` ``--epochs E``
+``--steps N`` ``--level L``. Quick mode: 16 neurons, 4/2, both phi settings, 2
+epochs, first 12 samples.
+"""
+from __future__ import annotations
+
+import argparse
+
+from benchmarks._common import RowStore
+from benchmarks.mpnc import mpnc_flight, scenario
+
+#: The paper's Table 2 (cost; level 3, 10 epochs; None: left the simulator's envelope).
+PAPER_TABLE2 = {
+    (50, 10, 2, True): 8.76, (50, 25, 5, True): 8.29, (50, 50, 10, True): 10.31,
+    (200, 10, 2, True): 7.56, (200, 25, 5, True): 7.17, (200, 50, 10, True): 8.95,
+    (50, 10, 2, False): None, (50, 25, 5, False): 7.47, (50, 50, 10, False): 9.58,
+    (200, 10, 2, False): 10.78, (200, 25, 5, False): 6.21, (200, 50, 10, False): 8.50,
+}
+PAPER_SDRE = 31.28
+
+
+def _entry(r) -> str:
+    if r.get("status") != "ok":
+        return f"{r.get('status')}: {str(r.get('error', ''))[:60]}"
+    if r.get("crashed"):
+        return f"{r['crash_reason']} @ {r['crash_time_s']:.1f} s (cost so far {r['cost']:.1f})"
+    return f"{r['cost']:.2f}"
+
+
+def sdre_row(sc, steps) -> dict:
+    from mpnc_jax.flight import flight_metrics, fly
+    from mpnc_jax.scenarios import flight_spec, make_controller
+
+    spec = flight_spec(sc, make_controller("sdre", sc))
+    if steps is not None:
+        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
+    res = fly(spec, sc.s0)
+    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    return {"cost": m["cost"], "crashed": m["crashed"], "crash_reason": m["crash_reason"],
+            "crash_time_s": m["crash_time_s"], "rms_position_error_ft": m["rms_position_error_ft"],
+            "control_effort": m["control_effort"], "seconds": res.wall_seconds, "compile_s": res.compile_seconds,
+            "n_steps": spec.n_steps}
+
+
+def run(quick: bool = False, out=None, argv=()) -> dict:
+    p = argparse.ArgumentParser(prog="python -m benchmarks grid")
+    p.add_argument("--hidden", default="16" if quick else "50,200")
+    p.add_argument("--hu", default="4/2" if quick else "10/2,25/5,50/10")
+    p.add_argument("--phi", default="on,off")
+    p.add_argument("--epochs", type=int, default=2 if quick else 10)
+    p.add_argument("--steps", type=int, default=12 if quick else None)
+    p.add_argument("--level", default="3")
+    a = p.parse_args(list(argv))
+    hiddens = [int(h) for h in a.hidden.split(",")]
+    hus = [tuple(int(v) for v in s.split("/")) for s in a.hu.split(",")]
+    phis = [s.strip() == "on" for s in a.phi.split(",")]
+    sc = scenario()
+    steps_s = a.steps if a.steps is not None else "all"
+    configs = [(h, n, u, ph) for ph in phis for h in hiddens for (n, u) in hus]
+    store = RowStore(out, "grid", progress_desc="grid", total=len(configs) + 1)
+    rows = [store.run(f"sdre|steps={steps_s}", {"controller": "sdre", "steps": steps_s, "speed_ftps": 20.0,
+                                                "paper_cost": PAPER_SDRE},
+                      lambda: sdre_row(sc, a.steps))]
+    for (h, n, u, ph) in configs:
+        settings = {"controller": "mpnc", "level": a.level, "hidden": h, "horizon": n, "update": u,
+                    "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, "speed_ftps": 20.0,
+                    "paper_cost": PAPER_TABLE2.get((h, n, u, ph), "n/a")}
+        key = "|".join(f"{k}={v}" for k, v in settings.items() if k != "paper_cost")
+        rows.append(store.run(key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_flight(
+            sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph, steps=a.steps,
+            progress=f"grid {h} {n}/{u} phi={'on' if ph else 'off'}")))
+    store.close()
+    for r in rows:
+        r["entry"] = _entry(r)
+        if r.get("paper_cost") is None:
+            r["paper_cost"] = "left envelope"
+    # Table 2 layout: columns hidden x horizon/update, rows with / without phi.
+    heads = [f"{h} / {n}/{u}" for h in hiddens for (n, u) in hus]
+    lines = ["| | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads)]
+    for ph in phis:
+        cells = []
+        for h in hiddens:
+            for (n, u) in hus:
+                r = next((r for r in rows if r.get("controller") == "mpnc" and r.get("hidden") == h
+                          and r.get("horizon") == n and r.get("update") == u and r.get("cost_to_go") == ph), None)
+                cells.append(r["entry"] if r else "-")
+        lines.append(f"| MPNC {'with' if ph else 'without'} phi | " + " | ".join(cells) + " |")
+    lines.append(f"| SDRE alone | {rows[0]['entry']} |" + " |" * (len(heads) - 1))
+    notes = [
+        f"{'QUICK (tiny sizes, first ' + str(a.steps) + ' samples)' if quick else 'paper grid'}; level {a.level}, "
+        f"{a.epochs} epochs; entry = accumulated eq. 3 cost, or the crash / envelope reason and time.",
+        "Table 2 layout (hidden / horizon/update):\n\n" + "\n".join(lines) + "\n",
+        f"paper (FlightLab): SDRE alone {PAPER_SDRE}; MPNC 6.21-10.78; shape to compare, not digits.",
+        "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
+    ]
+    columns = ["controller", "hidden", "horizon", "update", "cost_to_go", "status", "entry", "cost", "crashed",
+               "paper_cost", "seconds", "compile_s", "update_p95_s"]
+    return {"rows": rows, "columns": columns, "notes": notes}

@@ -1,0 +1,168 @@
+"""Table 1 on our plant: cost, GFLOPs and wall time per simplification level, in one run.
+
+For accurate and levels 1-4 at the paper's settings (200 neurons, horizon 25 /
+update 5, 10 epochs, 20 ft/s test path) one MPNC flight each
+(:func:`benchmarks.mpnc.mpnc_flight`), with each column also as a ratio to the
+accurate level.
+
+GFLOPs. XLA's HLO cost analysis of a compiled program counts the body of every
+while loop once (``lax.scan`` and ``fori_loop`` lower to while loops), whatever
+its trip count: for the update program (10 epochs x 25-step rollout + its
+backward pass, with SDA Riccati iterations inside) that undercounts by orders of
+magnitude; it is reported as ``xla_gflops_loops_once``. ``gflops`` is a
+loop-aware count of the same programs (:func:`benchmarks._common.jaxpr_flops`):
+the jaxpr of the update (``plan_chunk``) and of ``advance_chunk``, XLA's
+per-operation conventions (dot = 2MNK, one flop per elementwise op or reduced
+element, transcendentals separate), every scan body times its length, the
+Riccati SDA ``while_loop`` times its measured median iteration count
+(:func:`benchmarks.mpnc.sda_trips`), the costlier branch of a ``cond``; times the
+number of updates and advances in the flight. The count is checked against XLA
+on loop-free programs (``flops_check`` in the JSON): one derivative evaluation
+(ours vs XLA's analysis of the unoptimized HLO, which counts each operation once;
+the compiled HLO counts more because fusion duplicates cheap producers), and one
+truth step (2 RK4 substeps = 8 derivative evaluations: ours vs 8 x one derivative).
+
+Options: ``--levels``, ``--steps``, ``--hidden``, ``--horizon``, ``--update``, ``--epochs``
+(as for ``mpnc``). With ``--out DIR``: ``DIR/levels.png`` (cost against time, ours
+and the paper's Table 1).
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks._common import RowStore, jaxpr_flops, xla_cost
+from benchmarks.mpnc import mpnc_flight, parse_options, scenario, sda_trips, settings_of
+
+#: The paper's Table 1 (200 neurons, 25/5; Pentium-3 750 MHz, MATLAB): cost, GFLOPs, seconds.
+PAPER_TABLE1 = {
+    "accurate": (5.85, 1060.0, 34 * 3600.0),
+    "1": (6.15, 84.1, 3.5 * 3600.0),
+    "2": (7.40, 84.0, 54 * 60.0),
+    "3": (7.17, 13.7, 33 * 60.0),
+    "4": (7.84, 7.22, 24 * 60.0),
+}
+
+
+def flops_check(sc) -> dict:
+    """Loop-free check of the flop count: one truth step, XLA vs our jaxpr count vs 8 x one derivative."""
+    from mpnc_jax.systems.helicopter import truth
+
+    p = sc.plant
+    u0 = jnp.zeros(p.n_u, sc.s0.dtype)
+    xla_step = xla_cost(jax.jit(p.step).lower(sc.s0, u0).compile())
+    ours_step = jaxpr_flops(jax.make_jaxpr(p.step)(sc.s0, u0))
+    c = p.c_trim + u0
+    lowered = jax.jit(truth.deriv).lower(p.params, sc.s0, c)
+    xla_deriv = xla_cost(lowered.compile())
+    pre = lowered.cost_analysis() or {}
+    xla_deriv_pre = float(pre.get("flops", float("nan")))
+    ours_deriv = jaxpr_flops(jax.make_jaxpr(truth.deriv)(p.params, sc.s0, c))
+    n_eval = 4 * p.params.n_substeps
+    return {
+        "n_derivative_evals_per_step": n_eval,
+        "xla_step_flops": xla_step["flops"], "xla_step_transcendentals": xla_step["transcendentals"],
+        "ours_step_flops": ours_step["flops"], "ours_step_transcendentals": ours_step["transcendentals"],
+        "xla_deriv_flops": xla_deriv["flops"], "xla_deriv_flops_unoptimized": xla_deriv_pre,
+        "ours_deriv_flops": ours_deriv["flops"],
+        "hand_step_flops": n_eval * ours_deriv["flops"],
+        "ours_over_xla_unoptimized_deriv": ours_deriv["flops"] / xla_deriv_pre,
+        "ours_over_xla_step": ours_step["flops"] / xla_step["flops"],
+    }
+
+
+def plot(rows, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if r.get("status") == "ok"]
+    acc = next((r for r in ok if r["level"] == "accurate"), None)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.4))
+    for r in ok:
+        ax[0].scatter(r["seconds"], r["cost"], color="C0")
+        ax[0].annotate(r["level"], (r["seconds"], r["cost"]), textcoords="offset points", xytext=(4, 4))
+    ax[0].set(xscale="log", xlabel="flight wall time [s] (ours)", ylabel="accumulated cost (ours, eq. 3)",
+              title="mpnc_jax, this machine")
+    for lv, (c, _g, t) in PAPER_TABLE1.items():
+        ax[1].scatter(t / 60.0, c, color="C1", marker="s")
+        ax[1].annotate(lv, (t / 60.0, c), textcoords="offset points", xytext=(4, 4))
+    ax[1].set(xscale="log", xlabel="simulation time [min] (paper)", ylabel="cost (paper)",
+              title="Wan & Bogdanov Table 1 (FlightLab, MATLAB)")
+    pa = PAPER_TABLE1["accurate"]
+    for lv, (c, _g, t) in PAPER_TABLE1.items():
+        ax[2].scatter(t / pa[2], c / pa[0], color="C1", marker="s", label="paper" if lv == "accurate" else None)
+        ax[2].annotate(lv, (t / pa[2], c / pa[0]), textcoords="offset points", xytext=(4, -10), color="C1")
+    if acc is not None and acc["seconds"] > 0 and acc["cost"] > 0:
+        for r in ok:
+            xs, ys = r["seconds"] / acc["seconds"], r["cost"] / acc["cost"]
+            ax[2].scatter(xs, ys, color="C0", label="ours" if r["level"] == "accurate" else None)
+            ax[2].annotate(r["level"], (xs, ys), textcoords="offset points", xytext=(4, 4), color="C0")
+    ax[2].set(xscale="log", xlabel="time / time(accurate)", ylabel="cost / cost(accurate)",
+              title="both, normalized to the accurate level")
+    ax[2].legend()
+    for a in ax:
+        a.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(quick: bool = False, out=None, argv=()) -> dict:
+    a = parse_options(argv, quick)
+    sc = scenario()
+    check = flops_check(sc)
+    trips = sda_trips(sc)
+    settings = settings_of(a)
+    store = RowStore(out, "levels", progress_desc="levels", total=len(a.levels))
+    rows = []
+    for lv in a.levels:
+        key = f"level={lv}|" + "|".join(f"{k}={v}" for k, v in settings.items())
+        rows.append(store.run(key, {"level": lv, **settings},
+                              lambda lv=lv: mpnc_flight(sc, level=lv, hidden=a.hidden, horizon=a.horizon,
+                                                        update=a.update, epochs=a.epochs, steps=a.steps,
+                                                        progress=f"levels {lv}", flops=True, while_trips=trips)))
+    store.close()
+    acc = next((r for r in rows if r["level"] == "accurate" and r["status"] == "ok"), None)
+    for r in rows:
+        paper = PAPER_TABLE1.get(r["level"])
+        if paper:
+            r["paper_cost"], r["paper_gflops"], r["paper_seconds"] = paper
+            pa = PAPER_TABLE1["accurate"]
+            r["paper_cost_ratio"], r["paper_gflops_ratio"], r["paper_seconds_ratio"] = (
+                paper[0] / pa[0], paper[1] / pa[1], paper[2] / pa[2])
+        if acc is not None and r["status"] == "ok":
+            r["cost_ratio"] = r["cost"] / acc["cost"]
+            r["gflops_ratio"] = r["gflops"] / acc["gflops"]
+            r["seconds_ratio"] = r["seconds"] / acc["seconds"]
+    notes = [
+        f"settings: {settings}; {'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
+        f"flop-count check (loop-free): one derivative evaluation, our jaxpr count "
+        f"{check['ours_deriv_flops']:.0f} vs XLA on the unoptimized HLO {check['xla_deriv_flops_unoptimized']:.0f} "
+        f"(ratio {check['ours_over_xla_unoptimized_deriv']:.3f}) and on the compiled HLO "
+        f"{check['xla_deriv_flops']:.0f} (fusion duplicates elementwise producers into several consumers, so the "
+        f"compiled count is higher); one truth step: ours {check['ours_step_flops']:.0f}, hand estimate "
+        f"{check['n_derivative_evals_per_step']} derivative evaluations x {check['ours_deriv_flops']:.0f} = "
+        f"{check['hand_step_flops']:.0f} (+ the RK4 combinations and the quasi-steady tail inflow), XLA compiled "
+        f"{check['xla_step_flops']:.0f}.",
+        f"gflops: loop-aware count of the update and advance programs x calls; Riccati SDA while loops "
+        f"taken at the measured median of {trips:g} iterations; xla_gflops_loops_once: XLA's cost analysis "
+        f"of the same compiled programs (every loop body counted once), shown to make the undercount visible.",
+        "seconds: flight wall time without compile (the paper's 'time' is its whole simulation run); "
+        "ratios are to the accurate level of this same run.",
+        "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
+    ]
+    if out:
+        path = os.path.join(out, "levels.png")
+        try:
+            plot(rows, path)
+            notes.append(f"plot: {path}")
+        except Exception as exc:   # noqa: BLE001 - a plot failure must not lose the table
+            notes.append(f"plot failed: {type(exc).__name__}: {exc}")
+    columns = ["level", "status", "cost", "cost_ratio", "gflops", "gflops_ratio", "seconds", "seconds_ratio",
+               "compile_s", "crashed", "xla_gflops_loops_once", "paper_cost", "paper_gflops", "paper_seconds"]
+    return {"rows": rows, "columns": columns, "notes": notes, "settings": settings, "flops_check": check,
+            "sda_trips": trips}

@@ -1,0 +1,219 @@
+"""MPNC performance at the paper's settings, per simplification level (issue 4, item 7).
+
+For each level (accurate, 1, 2, 3, 4) one MPNC flight of the paper's test path at
+20 ft/s (200 neurons, horizon 25, update 5, 10 epochs, alpha 0.7, cost-to-go on)
+with :func:`mpnc_jax.flight.fly` (chunked driver: one compiled ``plan`` = the
+training update, one compiled ``advance`` = act + truth step over the update
+interval). Measured per level:
+
+* update latency (``FlightResult.update_seconds``: wall time of each ``plan`` call,
+  blocked): median, p95, max;
+* flight wall time (run, compile excluded) and real-time factor = flight seconds /
+  wall seconds;
+* compile time (``FlightResult.compile_seconds``: init + compile of both programs +
+  the first update's run, as ``fly`` measures it);
+* memory: XLA's memory analysis of the compiled update program (arguments +
+  outputs + temporaries) and the process's peak RSS so far;
+* flight cost (eq. 3 accumulated), crash verdict.
+
+Goals (issue 4): every update < 0.485 s at p95; level 3 flight <= 15 s; accurate
+<= 45 s; compile < 15 s; memory < 2 GiB.
+
+Options (after the name): ``--levels accurate,1,2,3,4`` ``--steps N`` (fly only the
+first N samples) ``--hidden --horizon --update --epochs`` (override the settings).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import RowStore, jaxpr_flops, peak_rss_mb, xla_cost, xla_memory_mb
+
+PAPER = dict(hidden=200, horizon=25, update=5, epochs=10)
+QUICK = dict(hidden=16, horizon=4, update=2, epochs=2)
+QUICK_STEPS = 12
+LEVEL_NAMES = ("accurate", "1", "2", "3", "4")
+UPDATE_BUDGET_S = 0.485  # the paper's update interval: 5 samples of 0.097 s
+GIB_MB = 1024.0
+
+#: Reuse one controller object per configuration within the process. The controller's
+#: optimizer (optax closures) is a static part of the compiled programs' cache key, so a
+#: fresh controller always recompiles; reusing it lets a second flight of the same
+#: configuration hit the in-memory compilation cache. Off for measurements (every
+#: row's compile time is then real); the smoke test turns it on.
+CACHE_CONTROLLERS = False
+_CONTROLLERS: dict = {}
+
+
+def scenario(speed: float = 20.0):
+    from mpnc_jax.scenarios import helicopter_scenario
+
+    return helicopter_scenario(speed)
+
+
+def sda_trips(sc, n: int = 16, seed: int = 0) -> float:
+    """Median SDA iteration count of the DARE on ``sdc(x)`` at ``n`` states near the start.
+
+    Used as the trip count of the Riccati ``while_loop`` in :func:`jaxpr_flops`
+    (the only data-dependent loop in the programs). States: the initial hover state
+    and ``n - 1`` random perturbations (5 ft/s, 0.1 rad/s, 0.1 rad scale).
+    """
+    from mpnc_jax.linalg import solve_dare_certified
+
+    x0 = np.asarray(sc.plant.observe(sc.s0))
+    rng = np.random.default_rng(seed)
+    scale = np.array([5, 5, 0.1, 0.1, 5, 0.1, 0.1, 0.1, 0.1, 0, 0, 0], float)
+    xs = x0 + rng.normal(size=(n, x0.size)) * scale
+    xs[0] = x0
+
+    def it(x):
+        Phi, Gamma = sc.plant.sdc(x)
+        return solve_dare_certified(Phi, Gamma, sc.weights.Q, sc.weights.R).iterations
+
+    its = np.asarray(jax.jit(jax.vmap(it))(jnp.asarray(xs)))
+    return float(np.median(its))
+
+
+def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool = True, alpha: float = 0.7,
+                steps: int | None = None, seed: int = 0, progress: bool | str = True,
+                flops: bool = False, while_trips: float = 1.0) -> dict:
+    """Fly one MPNC configuration and return its measurements (a flat JSON-able dict).
+
+    ``steps``: fly only the first ``steps`` samples (None: the whole path).
+    ``flops``: also count the loop-aware flops of the update (``plan``) and ``advance``
+    programs (:func:`benchmarks._common.jaxpr_flops`, Riccati while loops at
+    ``while_trips`` iterations) and XLA's own (loops counted once) analysis.
+    """
+    from mpnc_jax.flight import advance_chunk, flight_metrics, fly, init_flight, plan_chunk
+    from mpnc_jax.scenarios import flight_spec, make_controller
+
+    opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
+                cost_to_go=cost_to_go)
+    ckey = (id(sc.plant), tuple(sorted(opts.items())))
+    ctrl = _CONTROLLERS.get(ckey) if CACHE_CONTROLLERS else None
+    if ctrl is None:
+        ctrl = make_controller("mpnc", sc, **opts)
+        if CACHE_CONTROLLERS:
+            _CONTROLLERS[ckey] = ctrl
+    spec = flight_spec(sc, ctrl)
+    if steps is not None:
+        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
+    key = jax.random.PRNGKey(seed)
+    t0 = time.perf_counter()
+    res = fly(spec, sc.s0, key, progress=progress)
+    total = time.perf_counter() - t0
+    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    lat = np.asarray(res.update_seconds)
+    train_ok = np.asarray(res.plan_info["train_ok"]) if isinstance(res.plan_info, dict) else None
+    out = {
+        "cost": m["cost"], "crashed": m["crashed"], "crash_reason": m["crash_reason"],
+        "crash_time_s": m["crash_time_s"], "rms_position_error_ft": m["rms_position_error_ft"],
+        "control_effort": m["control_effort"], "n_steps": spec.n_steps, "n_updates": int(lat.size),
+        "flight_s": spec.n_steps * sc.plant.dt,
+        "update_median_s": float(np.median(lat)), "update_p95_s": float(np.percentile(lat, 95)),
+        "update_max_s": float(lat.max()),
+        "seconds": float(res.wall_seconds), "compile_s": float(res.compile_seconds), "total_s": total,
+        "real_time_factor": float(spec.n_steps * sc.plant.dt / res.wall_seconds),
+        "epochs_skipped": int((~train_ok).sum()) if train_ok is not None else None,
+    }
+    # The compiled programs (in-memory compilation cache hit: fly compiled the same ones).
+    fs = jax.jit(init_flight)(spec, sc.s0, key)
+    j0 = jnp.int32(0)
+    plan_c = jax.jit(plan_chunk).lower(spec, fs, j0).compile()
+    fs_p, _ = plan_c(spec, fs, j0)
+    adv_c = jax.jit(advance_chunk).lower(spec, fs_p, j0).compile()
+    mem = xla_memory_mb(plan_c)
+    out["xla_update_mem_mb"] = mem.get("total_mb", float("nan"))
+    out["xla_advance_mem_mb"] = xla_memory_mb(adv_c).get("total_mb", float("nan"))
+    out["peak_rss_mb"] = peak_rss_mb()
+    if flops:
+        try:
+            out.update(_flop_counts(spec, fs, fs_p, j0, plan_c, adv_c, while_trips, float(res.wall_seconds)))
+        except Exception as exc:   # noqa: BLE001 - keep the timing row if the analysis fails
+            out["flops_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+def _flop_counts(spec, fs, fs_p, j0, plan_c, adv_c, while_trips, wall):
+    from mpnc_jax.flight import advance_chunk, plan_chunk
+
+    n_chunks = spec.n_chunks
+    xp, xa = xla_cost(plan_c), xla_cost(adv_c)
+    jp = jaxpr_flops(jax.make_jaxpr(plan_chunk)(spec, fs, j0), while_trips=while_trips)
+    ja = jaxpr_flops(jax.make_jaxpr(advance_chunk)(spec, fs_p, j0), while_trips=while_trips)
+    return {
+        "gflops": n_chunks * (jp["flops"] + ja["flops"]) / 1e9,
+        "gtranscendentals": n_chunks * (jp["transcendentals"] + ja["transcendentals"]) / 1e9,
+        "update_mflops": jp["flops"] / 1e6, "advance_mflops": ja["flops"] / 1e6,
+        "update_riccati_whiles": jp["while_executions"],
+        "xla_gflops_loops_once": n_chunks * (xp["flops"] + xa["flops"]) / 1e9,
+        "xla_update_mflops_loops_once": xp["flops"] / 1e6,
+        "gflops_per_s": n_chunks * (jp["flops"] + ja["flops"]) / 1e9 / wall,
+    }
+
+
+def parse_options(argv, quick: bool, *, levels_default=LEVEL_NAMES) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks mpnc|levels")
+    p.add_argument("--levels", default=",".join(levels_default))
+    p.add_argument("--steps", type=int, default=QUICK_STEPS if quick else None)
+    for k in ("hidden", "horizon", "update", "epochs"):
+        p.add_argument(f"--{k}", type=int, default=(QUICK if quick else PAPER)[k])
+    a = p.parse_args(list(argv))
+    a.levels = [s.strip() for s in a.levels.split(",") if s.strip()]
+    return a
+
+
+def settings_of(a) -> dict:
+    return {"hidden": a.hidden, "horizon": a.horizon, "update": a.update, "epochs": a.epochs,
+            "steps": a.steps if a.steps is not None else "all", "speed_ftps": 20.0, "alpha": 0.7}
+
+
+def _met(v) -> str:
+    return "-" if v is None else ("met" if v else "NOT met")
+
+
+def run(quick: bool = False, out=None, argv=()) -> dict:
+    a = parse_options(argv, quick)
+    sc = scenario()
+    settings = settings_of(a)
+    store = RowStore(out, "mpnc", progress_desc="mpnc levels", total=len(a.levels), reuse=("levels",))
+    rows = []
+    for lv in a.levels:
+        key = f"level={lv}|" + "|".join(f"{k}={v}" for k, v in settings.items())
+        row = store.run(key, {"level": lv, **settings},
+                        lambda lv=lv: mpnc_flight(sc, level=lv, hidden=a.hidden, horizon=a.horizon, update=a.update,
+                                                  epochs=a.epochs, steps=a.steps, progress=f"mpnc level {lv}"))
+        if row["status"] == "ok":
+            row["p95_under_interval"] = row["update_p95_s"] < UPDATE_BUDGET_S
+            row["compile_under_15s"] = row["compile_s"] < 15.0
+            row["memory_under_2GiB"] = max(row["peak_rss_mb"], row["xla_update_mem_mb"]) < 2 * GIB_MB
+            limit = {"3": 15.0, "accurate": 45.0}.get(lv)
+            row["flight_goal_s"] = limit
+            row["flight_goal_met"] = (row["seconds"] <= limit) if limit is not None else None
+        rows.append(row)
+    store.close()
+    notes = [
+        f"settings: {settings}; {'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
+        "update_*: wall time per training update (plan call, blocked); seconds: flight wall time without "
+        "compile; real_time_factor = flight seconds / wall seconds; compile_s as fly() measures it (init + "
+        "both compiles + the first update's run).",
+        "memory: xla_update_mem_mb = XLA memory analysis of the compiled update (args + outputs + temps); "
+        "peak_rss_mb = process ru_maxrss so far (includes all earlier rows).",
+        "goals: p95 < 0.485 s (every level), level 3 flight <= 15 s, accurate <= 45 s, compile < 15 s, "
+        "memory < 2 GiB.",
+        "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
+    ]
+    for r in rows:
+        if r["status"] == "ok":
+            notes.append(f"level {r['level']}: p95 {_met(r['p95_under_interval'])}, flight "
+                         f"{_met(r['flight_goal_met'])}, compile {_met(r['compile_under_15s'])}, memory "
+                         f"{_met(r['memory_under_2GiB'])}")
+        else:
+            notes.append(f"level {r['level']}: {r['status']} {r.get('error', '')}")
+    columns = ["level", "status", "cost", "crashed", "update_median_s", "update_p95_s", "update_max_s", "seconds",
+               "real_time_factor", "compile_s", "xla_update_mem_mb", "peak_rss_mb", "n_updates"]
+    return {"rows": rows, "columns": columns, "notes": notes, "settings": settings}

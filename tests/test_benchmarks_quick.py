@@ -1,0 +1,128 @@
+"""The flight / mpnc / levels / grid benchmarks at tiny sizes, in-process, so they cannot rot.
+
+One process, so the scenario (trim) and the compiled MPNC programs are shared:
+``mpnc``, ``levels`` and ``grid`` use the same tiny configuration (level 3, 4
+hidden units, horizon 2 / update 2, 1 epoch, 4 samples), compiled once. Checks
+structure and bookkeeping (rows, resume, crash/error recording, flop counter
+against XLA on a loop-free program, loop trip counts), never speed.
+"""
+import json
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from benchmarks import _common
+
+TINY = ["--levels", "3", "--steps", "4", "--hidden", "4", "--horizon", "2", "--update", "2", "--epochs", "1"]
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    from benchmarks import mpnc
+
+    mpnc.CACHE_CONTROLLERS = True   # compile the tiny configuration once for the whole module
+    yield tmp_path_factory.mktemp("bench")
+    mpnc.CACHE_CONTROLLERS = False
+
+
+def test_jaxpr_flops_counts_loops_and_matches_xla_on_loop_free():
+    A = jnp.ones((3, 4))
+    B = jnp.ones((4, 5))
+
+    def f(a, b):
+        return jnp.sin(a @ b) + 1.0
+
+    one = _common.jaxpr_flops(jax.make_jaxpr(f)(A, B))
+    # dot 2*3*4*5 = 120, add 15; sin is a transcendental
+    assert one["flops"] == 135.0 and one["transcendentals"] == 15.0
+    xla = _common.xla_cost(jax.jit(f).lower(A, B).compile())
+    assert xla["flops"] == pytest.approx(one["flops"], rel=0.2)
+
+    def looped(a, b):
+        return jax.lax.scan(lambda c, _: (c, f(a, b)), 0.0, None, length=7)[1]
+
+    seven = _common.jaxpr_flops(jax.make_jaxpr(looped)(A, B))
+    assert seven["flops"] == 7 * one["flops"]
+
+    def wl(x):
+        return jax.lax.while_loop(lambda c: c[0] < 3, lambda c: (c[0] + 1, c[1] * 2.0), (0, x))[1]
+
+    w = _common.jaxpr_flops(jax.make_jaxpr(wl)(A), while_trips=3.0)
+    assert w["while_executions"] == 1.0
+    assert w["flops"] == 3.0 * (1 + 12 + 1)   # body: counter add + 12 muls; cond: one compare
+
+
+def test_rowstore_records_errors_nonfinite_and_resumes(tmp_path):
+    s = _common.RowStore(tmp_path, "t")
+    r1 = s.run("a", {"x": 1}, lambda: {"v": 1.0})
+    r2 = s.run("b", {"x": 2}, lambda: 1 / 0)
+    r3 = s.run("c", {"x": 3}, lambda: {"v": float("nan")})
+    assert (r1["status"], r2["status"], r3["status"]) == ("ok", "error", "non-finite")
+    assert "ZeroDivisionError" in r2["error"] and r3["nonfinite"] == ["v"]
+    assert r1["machine"]["cpu"] and r1["machine"]["jax"]
+    lines = (tmp_path / "t.jsonl").read_text().splitlines()
+    assert len(lines) == 3
+    s2 = _common.RowStore(tmp_path, "t")
+    again = s2.run("a", {"x": 1}, lambda: pytest.fail("finished row must not run again"))
+    assert again["resumed"] and again["v"] == 1.0
+    s3 = _common.RowStore(tmp_path, "u", reuse=("t",))
+    reused = s3.run("a", {"x": 1}, lambda: pytest.fail("row of t must be reused"))
+    assert reused["reused_from"] == "t"
+
+
+def test_mpnc_quick_and_resume(out):
+    from benchmarks import mpnc
+
+    rep = mpnc.run(quick=True, out=out, argv=TINY)
+    (row,) = rep["rows"]
+    assert row["status"] == "ok", row
+    assert row["n_updates"] == 2 and row["update_p95_s"] >= row["update_median_s"] > 0
+    assert row["machine"]["jax"] == jax.__version__ and row["hidden"] == 4
+    rep2 = mpnc.run(quick=True, out=out, argv=TINY)
+    assert rep2["rows"][0]["resumed"]
+
+
+def test_levels_quick(out):
+    from benchmarks import levels
+
+    rep = levels.run(quick=True, out=out, argv=TINY)
+    (row,) = rep["rows"]
+    assert row["status"] == "ok", row
+    for k in ("level", "cost", "gflops", "seconds"):
+        assert k in row
+    # loop-aware count exceeds XLA's loops-once count (epochs x horizon loops)
+    assert row["gflops"] > row["xla_gflops_loops_once"] > 0
+    chk = rep["flops_check"]
+    # one step = 8 derivative evaluations plus the RK4 combinations and the tail-inflow
+    # update (a few % more), so the hand estimate is a lower bound within 10%
+    assert 0.9 * chk["ours_step_flops"] < chk["hand_step_flops"] <= chk["ours_step_flops"]
+    # same operations as XLA's unoptimized-HLO count (measured ratio 1.02; 10% for
+    # differences in how a few ops, e.g. integer_pow, are counted)
+    assert chk["ours_over_xla_unoptimized_deriv"] == pytest.approx(1.0, rel=0.1)
+    assert (out / "levels.png").exists()
+    saved = [json.loads(x) for x in (out / "levels.jsonl").read_text().splitlines()]
+    assert saved[0]["level"] == "3"
+
+
+def test_grid_quick(out):
+    from benchmarks import grid
+
+    rep = grid.run(quick=True, out=out, argv=["--hidden", "4", "--hu", "2/2", "--phi", "on", "--epochs", "1",
+                                              "--steps", "4"])
+    assert rep["rows"][0]["controller"] == "sdre" and rep["rows"][0]["status"] == "ok"
+    assert len(rep["rows"]) == 2 and rep["rows"][1]["status"] == "ok"
+    assert "MPNC with phi" in rep["notes"][1]
+
+
+def test_flight_quick_via_dispatcher(out, capsys):
+    from benchmarks.__main__ import main
+
+    assert main(["flight", "--quick", "--out", str(out), "--steps", "4", "--batch", "2", "--repeats", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "| task |" in text
+    rep = json.loads((out / "flight.json").read_text())
+    tasks = [r["task"] for r in rep["rows"]]
+    assert tasks[0].startswith("truth step") and "batch" in tasks[2]
+    assert all(r["status"] in ("ok", "skipped") for r in rep["rows"])
+    assert rep["rows"][2]["per_flight_s"] > 0 and (out / "flight.csv").exists()
