@@ -82,7 +82,7 @@ def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
     key = jax.random.PRNGKey(int(mpnc_opts.get("seed", 0)))
     res = fly(spec, sc.s0, key, progress=(f"{name}" if (chunked and progress) else False), jit_whole=not chunked)
     wall = time.perf_counter() - t0
-    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits, pos_index=(9, 10, 11))
     m.update({"controller": name, "speed_ftps": float(sc.task.path.speed),
               "wall_seconds": wall, "run_seconds": res.wall_seconds, "compile_seconds": res.compile_seconds,
               "n_steps": sc.n_steps, "dt_s": sc.plant.dt})

@@ -224,7 +224,10 @@ def flight_metrics(records: StepRecord, final: FlightState, dt: float, u_limits=
 
     * ``cost``: accumulated eq. 3 stage cost over the scored samples;
     * ``rms_position_error_ft`` / ``max_position_error_ft``: norm of the error's
-      position components ``pos_index`` over the scored samples;
+      position components ``pos_index`` over the scored samples. The default
+      (9, 10, 11) is the helicopter's x y z (ft); other plants pass their own
+      indices, or None for the whole error vector (the keys keep the helicopter's
+      names, the values are in the error's units);
     * ``control_effort``: ``sum_k ||u_k||^2 dt`` (rad^2 s), ``u`` the deviation
       from trim, over the scored samples;
     * ``saturation_fraction`` (when ``u_limits (n_u,)`` is given): share of scored
@@ -232,7 +235,12 @@ def flight_metrics(records: StepRecord, final: FlightState, dt: float, u_limits=
     * crash fields from :func:`crash_summary`; ``scored_steps``, ``flight_time_s``.
     """
     scored = np.asarray(records.scored)
-    e = np.asarray(records.e)[:, list(pos_index)]
+    e = np.asarray(records.e)
+    if pos_index is not None:
+        if max(pos_index) >= e.shape[1]:
+            raise ValueError(f"pos_index {tuple(pos_index)} out of range for a tracking error of {e.shape[1]} "
+                             "components: pass pos_index=(...) for this plant, or None for the whole error")
+        e = e[:, list(pos_index)]
     pe = np.sqrt(np.sum(e**2, axis=1))[scored]
     u = np.asarray(records.u)[scored]
     out = {

@@ -1,24 +1,30 @@
 """Plots of flights: the paper's Figure 5 (3-D path with target) and Figure 6 (controls).
 
 Inputs are plain numpy arrays (from ``FlightResult.records`` or a saved ``.npz``),
-so these work on saved runs too. Position is NED in ft; plots show altitude
+so these work on saved runs too. Every function builds a ``matplotlib.figure.Figure``
+without pyplot (no backend is selected, none is changed: safe headless and in
+notebooks), writes it to ``path_png`` when one is given, and returns it. Position is NED in ft; plots show altitude
 ``h = -z`` upward, as in the paper. Controls are shown in degrees, absolute
 commanded blade angles, with the limits drawn.
 """
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # noqa: E402  (files only; no display needed)
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+def _finish(fig: Figure, path_png):
+    fig.tight_layout()
+    if path_png:
+        fig.savefig(path_png, dpi=110)
+    return fig
+
 
 CONTROL_NAMES = ("theta0 (0.75R)", "theta1c (lateral)", "theta1s (longitudinal)", "thetaT (tail)")
 
 
-def plot_path_3d(paths: dict, target_xyz: np.ndarray, path_png: str, *, title: str = "Position in the XYZ space", waypoints=None):
+def plot_path_3d(paths: dict, target_xyz: np.ndarray, path_png: str | None = None, *, title: str = "Position in the XYZ space", waypoints=None):
     """Figure 5: 3-D paths (``{label: (n, 3) NED xyz}``) against the target path ``(n, 3)``."""
-    fig = plt.figure(figsize=(7, 6))
+    fig = Figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     t = np.asarray(target_xyz)
     ax.plot(t[:, 0], t[:, 1], -t[:, 2], "k--", lw=1.2, label="target")
@@ -33,14 +39,13 @@ def plot_path_3d(paths: dict, target_xyz: np.ndarray, path_png: str, *, title: s
     ax.set_zlabel("altitude [ft]")
     ax.set_title(title)
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path_png)
 
 
-def plot_controls(t: np.ndarray, controls: dict, limits_deg, path_png: str, *, title: str = "Controls"):
+def plot_controls(t: np.ndarray, controls: dict, limits_deg, path_png: str | None = None, *, title: str = "Controls"):
     """Figure 6: absolute commanded controls in deg (``{label: (n, 4) rad}``) against time, limits dashed."""
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    fig = Figure(figsize=(8, 8))
+    axes = fig.subplots(4, 1, sharex=True)
     for label, c in controls.items():
         c = np.rad2deg(np.asarray(c))
         for i, ax in enumerate(axes):
@@ -54,14 +59,13 @@ def plot_controls(t: np.ndarray, controls: dict, limits_deg, path_png: str, *, t
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(title)
     axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path_png)
 
 
-def plot_errors(t: np.ndarray, pos_err: dict, path_png: str, *, title: str = "Position error"):
+def plot_errors(t: np.ndarray, pos_err: dict, path_png: str | None = None, *, title: str = "Position error"):
     """Position-error norm against time (``{label: (n,) ft}``)."""
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig = Figure(figsize=(8, 3.2))
+    ax = fig.subplots()
     for label, e in pos_err.items():
         ax.plot(t[: len(e)], e, label=label)
     ax.set_xlabel("time [s]")
@@ -69,14 +73,13 @@ def plot_errors(t: np.ndarray, pos_err: dict, path_png: str, *, title: str = "Po
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path_png)
 
 
-def plot_series(x, ys: dict, path_png: str, *, xlabel: str, ylabel: str, title: str = "", logy: bool = False):
+def plot_series(x, ys: dict, path_png: str | None = None, *, xlabel: str, ylabel: str, title: str = "", logy: bool = False):
     """Generic line plot (e.g. training cost per update)."""
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig = Figure(figsize=(7, 3.5))
+    ax = fig.subplots()
     for label, y in ys.items():
         ax.plot(x[: len(y)], y, label=label)
     if logy:
@@ -86,6 +89,4 @@ def plot_series(x, ys: dict, path_png: str, *, xlabel: str, ylabel: str, title: 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path_png, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path_png)

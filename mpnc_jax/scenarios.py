@@ -88,9 +88,13 @@ def make_controller(name: str, sc: HelicopterScenario, **mpnc_options):
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
 
 
-def flight_spec(sc: HelicopterScenario, controller) -> FlightSpec:
+def flight_spec(sc: HelicopterScenario, controller, n_steps: int | None = None) -> FlightSpec:
+    """FlightSpec of the scenario for ``controller``; ``n_steps`` (default: the whole path) shortens it."""
+    n = sc.n_steps if n_steps is None else int(n_steps)
+    if n < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     return FlightSpec(truth=sc.plant, model=sc.plant, controller=controller, task=sc.task,
-                      weights=sc.weights, monitor=sc.monitor, n_steps=sc.n_steps)
+                      weights=sc.weights, monitor=sc.monitor, n_steps=n)
 
 
 #: Feature scales for the helicopter network inputs (``helicopter_features`` order:

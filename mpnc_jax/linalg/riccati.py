@@ -24,6 +24,9 @@ Algorithms (numerics in ``shared/reference/riccati.md``):
   CARE: ``Ac Y + Y Ac' + G = 0`` (Lyapunov), ``Abar = 2 P Y``,
   ``Bbar = -2 P Y K'``; both ``Qbar = Y``, ``Rbar = K Y K'``, with
   ``G = (Pbar + Pbar')/2``. The loop itself is never differentiated.
+  Being a ``custom_vjp``, the solvers support reverse mode (``grad``, ``vjp``,
+  ``jacrev``) only: ``jvp``/``jacfwd``/``hessian`` through them raise a
+  ``TypeError`` (a ``custom_jvp`` variant is not implemented yet).
 
 Certificate (every solve carries one; ``ok`` is a boolean array):
 

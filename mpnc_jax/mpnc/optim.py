@@ -91,6 +91,9 @@ def delta_bar_delta(
     """Delta-bar-delta descent: updates ``-eps(t+1) * g`` (see the module docstring).
 
     The state is ``(DeltaBarDeltaState, optax.ScaleState)`` (an ``optax.chain``).
+    Rates are weight change per unit gradient, so they must match the cost's scale
+    (the helicopter uses 2e-6, ``mpnc_jax.scenarios.HELICOPTER_DBD``; these defaults
+    diverge there).
     """
     return optax.chain(
         scale_by_delta_bar_delta(learning_rate, kappa, phi, theta, min_rate, max_rate),

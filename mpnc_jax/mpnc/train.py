@@ -43,6 +43,12 @@ class MPNCConfig(struct.PyTreeNode):
     update: U samples between updates (``U <= N``). epochs: E >= 1 per update.
     alpha: eq. 5 blend in [0, 1] (0.7 in the paper). use_cost_to_go: eq. 10 on/off.
     Invalid values raise ``ValueError`` on construction (before anything is traced).
+
+    On a new plant: the untrained network contributes ~0, so at first only
+    ``(1 - alpha) K e`` acts; with alpha = 0.7 that is 30% of the SDRE gain, which
+    must still stabilize the plant (it does for the helicopter; a cart-pole in
+    notebook 05 needed alpha = 0.3). Optimizer rates scale with 1 / (cost scale):
+    see ``mpnc_jax.scenarios.HELICOPTER_DBD`` for how the helicopter's were chosen.
     """
 
     hidden: int = struct.field(pytree_node=False, default=50)
