@@ -200,6 +200,7 @@ def run_montecarlo(controller_name: str, n: int, wind="none", uncertainty: float
     from mpnc_jax.scenarios import helicopter_scenario, make_controller
 
     sc = helicopter_scenario(speed) if scenario is None else scenario
+    unc.check_servo_integrable(sc.plant.params, float(uncertainty))
     n_steps = sc.n_steps if n_steps is None else int(n_steps)
     if n_steps <= 0:
         raise ValueError(f"n_steps must be positive, got {n_steps}")

@@ -84,6 +84,10 @@ def test_bad_input(sc):
             run_montecarlo(**args)
     with pytest.raises(ValueError, match="controller"):
         run_montecarlo("pid", 4, scenario=sc)
+    # scale 2 samples servo lags down to 0.2 tau: h / tau = 4.9, beyond RK4's real-axis limit
+    # (measured: such a flight went non-finite within 0.4 s for every controller)
+    with pytest.raises(ValueError, match="integrable"):
+        run_montecarlo("lq", 4, "none", 2.0, scenario=sc)
 
 
 def test_perturbation_apply_and_validation(sc):

@@ -16,6 +16,10 @@ model's hub and fuselage sit on the plane of symmetry). The products of inertia
 are kept. The sigma values are engineering estimates for a flight-test
 weight/balance spread, not published data.
 
+The truth model's RK4 substep must resolve the fastest sampled servo:
+:func:`check_servo_integrable` rejects scales that would make a flight blow up
+numerically (h / tau >= 2.785; with the default 2 substeps, scale <= ~1.6).
+
 A multiplier must stay positive: :func:`sample` rejects a ``scale`` for which the
 truncated range reaches ``<= 0.05``, and :func:`apply` raises ``ValueError`` for
 non-finite or non-positive multipliers when called eagerly (concrete arrays).
@@ -62,6 +66,24 @@ def check_scale(scale: float, sigma: Perturbation = SIGMA, truncate: float = 2.0
     if 1.0 - worst <= 0.05:
         raise ValueError(f"uncertainty scale {scale} lets a multiplier reach {1.0 - worst:.2f} <= 0.05 "
                          f"(largest sigma x {truncate} truncation); use scale < {0.95 / (worst / scale):.2f}")
+
+
+#: RK4's stability limit on the negative real axis, |h lambda| < 2.785.
+RK4_REAL_LIMIT = 2.785
+
+
+def check_servo_integrable(params: HelicopterParams, scale: float, sigma: Perturbation = SIGMA,
+                           truncate: float = 2.0) -> None:
+    """ValueError if the fastest sampled servo (``tau_servo`` at its truncated minimum) is
+    beyond the RK4 substep's stability limit ``h / tau < 2.785`` (h = dt / n_substeps): such a
+    flight would go non-finite for numerical, not physical, reasons."""
+    tau_min = float(params.tau_servo) * (1.0 - float(scale) * float(sigma.tau_servo) * truncate)
+    h = params.dt / params.n_substeps
+    if tau_min <= 0 or h / tau_min >= RK4_REAL_LIMIT:
+        n_need = int(params.dt / (RK4_REAL_LIMIT * max(tau_min, 1e-9))) + 1
+        raise ValueError(f"uncertainty scale {scale}: servo time constant down to {tau_min:.4f} s is not "
+                         f"integrable with RK4 substeps of {h:.4f} s (needs h / tau < {RK4_REAL_LIMIT}); use a "
+                         f"smaller scale or params.n_substeps >= {n_need}")
 
 
 def sample(key: jax.Array, scale, sigma: Perturbation = SIGMA, truncate: float = 2.0) -> Perturbation:
