@@ -134,8 +134,23 @@ def row_machine() -> dict[str, Any]:
     except OSError:
         load = None
     return {"cpu": cpu_model(), "cores": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "loadavg": load,
+            "backend": jax.default_backend(), "loadavg": load, "git": git_revision(),
             "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+
+
+def git_revision() -> str | None:
+    """``HEAD`` commit of the repository the benchmarks run from, ``+dirty`` with uncommitted edits."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("+dirty" if dirty else "")) or None
 
 
 def _nonfinite_fields(d: dict) -> list[str]:
