@@ -1,9 +1,10 @@
-"""``mpnc`` command line: trim, fly, compare, sweep.
+"""``mpnc`` command line: trim, fly, compare, sweep, montecarlo.
 
     mpnc trim [--speed FT_S] [--altitude FT] [--json]
     mpnc fly --controller {lq,lq-heading,sdre,mpnc} [--speed FT_S] [--out DIR] [MPNC options]
     mpnc compare [--controllers sdre,mpnc] [--speed FT_S] [--out DIR] [MPNC options]
     mpnc sweep [--controllers lq,lq-heading,sdre] [--speeds 6:30:2] [--out DIR]
+    mpnc montecarlo --controller C --n N --wind LEVEL[,LEVEL] --uncertainty S --out DIR
     mpnc montecarlo --controller C --n N --wind {none,light,moderate,severe}[,...] --uncertainty SCALE
                     --seed S [--chunk M] [--steps K] --out DIR [MPNC options]
 
