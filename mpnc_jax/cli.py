@@ -102,6 +102,15 @@ def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
     return res, m
 
 
+def _target_positions(sc, t):
+    """Target NED positions (len(t), 3) ft at times ``t`` (s), one vmapped call."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    return np.asarray(jax.vmap(lambda tt: sc.task.path.target(tt)[0])(jnp.asarray(t)))
+
+
 def _save(out_dir, name, sc, res, m):
     import numpy as np
 
@@ -110,7 +119,7 @@ def _save(out_dir, name, sc, res, m):
     os.makedirs(out_dir, exist_ok=True)
     r = res.records
     t = np.asarray(r.k) * sc.plant.dt
-    tgt = np.stack([np.asarray(sc.task.path.target(float(tt))[0]) for tt in t])
+    tgt = _target_positions(sc, t)
     np.savez_compressed(os.path.join(out_dir, f"trajectory_{name}.npz"), t=t, s=np.asarray(r.s), x=np.asarray(r.x),
                         x_des=np.asarray(r.x_des), e=np.asarray(r.e), u=np.asarray(r.u), c=np.asarray(r.c),
                         cost=np.asarray(r.cost), scored=np.asarray(r.scored), target_pos=tgt)
@@ -185,7 +194,7 @@ def cmd_compare(a) -> int:
                   f"{m['real_time_factor']:.2f}")
     if a.out:
         t = np.arange(sc.n_steps) * sc.plant.dt
-        tgt = np.stack([np.asarray(sc.task.path.target(float(tt))[0]) for tt in t])
+        tgt = _target_positions(sc, t)
         paths = {n: np.asarray(r.records.x)[np.asarray(r.records.scored), 9:12] for n, r in results.items()}
         plots.plot_path_3d(paths, tgt, os.path.join(a.out, "path3d_compare.png"),
                            waypoints=np.asarray(sc.task.path.waypoints))
