@@ -104,7 +104,7 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
         spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
-    res = fly(spec, sc.s0, key, progress=progress)
+    res = fly(spec, sc.s0, key, progress=progress, jit_whole=False)  # chunked: latencies measured
     total = time.perf_counter() - t0
     m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
     lat = np.asarray(res.update_seconds)

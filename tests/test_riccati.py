@@ -308,6 +308,34 @@ def test_gradient_of_vmapped_batch_equals_per_item():
         np.testing.assert_allclose(g_one(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-10)
 
 
+def test_large_vmapped_batch_runs_in_chunks_and_matches_scipy():
+    """Batches above batching.CPU_CHUNK take the lax.map-over-chunks rule (padding
+    path: 150 = 2 x 64 + 22); results match scipy and the per-item solve, shared
+    (unbatched) Q and R broadcast, and the batched gradient equals the per-item one."""
+    from mpnc_jax.linalg import batching
+
+    assert batching.CPU_CHUNK is not None and 150 > batching.CPU_CHUNK
+    A, B, Q, R = batch(dare_system, "c2d", 21, 3, 1, count=150)
+    sol = _vdare(A, B, Q, R)
+    assert bool(np.all(sol.ok))
+    for i in (0, 63, 64, 127, 128, 149):
+        np.testing.assert_allclose(sol.P[i], _scipy_dare(A[i], B[i], Q[i], R[i]), rtol=1e-9)
+    if jax.default_backend() == "cpu":
+        jaxpr = str(jax.make_jaxpr(jax.vmap(solve_dare))(A, B, Q, R))
+        assert "scan" in jaxpr   # the chunk loop (lax.map)
+    shared = jax.jit(jax.vmap(solve_dare, in_axes=(0, 0, None, None)))(A, B, Q[0], R[0])
+    for i in (5, 140):
+        np.testing.assert_allclose(shared[i], solve_dare(A[i], B[i], Q[0], R[0]), rtol=1e-10)
+
+    def loss(A, B, Q, R):
+        return jnp.sum(solve_dare(A, B, Q, R) ** 2)
+
+    g_batch = jax.jit(jax.vmap(jax.grad(loss)))(A, B, Q, R)
+    g_one = jax.jit(jax.grad(loss))
+    for i in (0, 100, 149):
+        np.testing.assert_allclose(g_one(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-9)
+
+
 # ----------------------------------------------------------------------------- degenerate cases
 
 

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.solve import gj_solve
 
 __all__ = ["solve_stein", "solve_lyapunov", "SMITH_MAXITER"]
@@ -54,9 +55,15 @@ def _smith(A: jax.Array, Q: jax.Array, maxiter: int) -> tuple[jax.Array, jax.Arr
     return Y, converged
 
 
+@functools.lru_cache(maxsize=None)
+def _smith_chunked(maxiter: int):
+    """:func:`_smith` at a fixed cap, with the chunked CPU vmap rule (``batching.py``)."""
+    return cpu_chunked(functools.partial(_smith, maxiter=maxiter))
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _stein(A, Q, maxiter):
-    Y, converged = _smith(A, Q, maxiter)
+    Y, converged = _smith_chunked(maxiter)(A, Q)
     return jnp.where(converged, Y, jnp.nan)
 
 

@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.lyapunov import solve_lyapunov, solve_stein
 from mpnc_jax.linalg.solve import gj_solve
 
@@ -302,16 +303,19 @@ def _gate(cts, X, Y):
     return tuple(jnp.where(valid, c, jnp.zeros_like(c)) for c in cts)
 
 
-def _make_core(iterate, bwd_core):
-    """custom_vjp wrapper: primal (A, B, Q, R) -> (X, iterations, converged)."""
+def _make_core(nodiff, bwd_core):
+    """custom_vjp wrapper: primal (A, B, Q, R) -> (X, iterations, converged, residual, rho).
+
+    Only X is differentiated (implicit VJP); iterations/converged/residual/rho are
+    certificate values whose cotangents are ignored (zero gradient, as documented).
+    """
 
     @jax.custom_vjp
     def core(A, B, Q, R):
-        tol = _default_tol(A.dtype)
-        return iterate(A, B, Q, R, tol, MAXITER)
+        return nodiff(A, B, Q, R)
 
     def fwd(A, B, Q, R):
-        out = core(A, B, Q, R)
+        out = nodiff(A, B, Q, R)
         return out, (A, B, R, out[0])
 
     def bwd(res, cts):
@@ -320,10 +324,6 @@ def _make_core(iterate, bwd_core):
 
     core.defvjp(fwd, bwd)
     return core
-
-
-_dare_core = _make_core(_dare_iterate, _dare_bwd_core)
-_care_core = _make_core(_care_iterate, _care_bwd_core)
 
 
 # --------------------------------------------------------------------------- certified solves
@@ -361,27 +361,44 @@ def _certify(X, iters, converged, residual, rho, gain_fn):
     return RiccatiSolution(P, K, residual, rho, iters, ok)
 
 
-@jax.jit
-def _dare_impl(A, B, Q, R) -> RiccatiSolution:
-    X, iters, converged = _dare_core(A, B, Q, R)
-    Xs = lax.stop_gradient(X)
-    residual, K0 = _dare_residual(*map(lax.stop_gradient, (A, B, Q, R)), Xs)
+@cpu_chunked
+def _dare_nodiff(A, B, Q, R):
+    """Doubling + Newton + certificate values (never differentiated; chunked under vmap)."""
+    X, iters, converged = _dare_iterate(A, B, Q, R, _default_tol(A.dtype), MAXITER)
+    residual, K0 = _dare_residual(A, B, Q, R, X)
     rho = spectral_radius(A - B @ K0)
-    return _certify(X, iters, converged, residual, rho, lambda Xf: _dare_gain(A, B, R, Xf))
+    return X, iters, converged, residual, rho
 
 
-@jax.jit
-def _care_impl(A, B, Q, R) -> RiccatiSolution:
-    X, iters, converged = _care_core(A, B, Q, R)
-    Xs = lax.stop_gradient(X)
-    As, Bs, Qs, Rs = map(lax.stop_gradient, (A, B, Q, R))
-    residual, K0 = _care_residual(As, Bs, Qs, Rs, Xs)
-    Ac = As - Bs @ K0
+@cpu_chunked
+def _care_nodiff(A, B, Q, R):
+    """SDA-C + Newton + certificate values (never differentiated; chunked under vmap)."""
+    X, iters, converged = _care_iterate(A, B, Q, R, _default_tol(A.dtype), MAXITER)
+    residual, K0 = _care_residual(A, B, Q, R, X)
+    Ac = A - B @ K0
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
     g = jnp.linalg.norm(Ac) / jnp.sqrt(jnp.asarray(n, A.dtype))
     g = jnp.where(g > 0, g, jnp.ones_like(g))
     rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye, unroll=False))
+    return X, iters, converged, residual, rho
+
+
+_dare_core = _make_core(_dare_nodiff, _dare_bwd_core)
+_care_core = _make_core(_care_nodiff, _care_bwd_core)
+
+
+@jax.jit
+def _dare_impl(A, B, Q, R) -> RiccatiSolution:
+    X, iters, converged, residual, rho = _dare_core(A, B, Q, R)
+    residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
+    return _certify(X, iters, converged, residual, rho, lambda Xf: _dare_gain(A, B, R, Xf))
+
+
+@jax.jit
+def _care_impl(A, B, Q, R) -> RiccatiSolution:
+    X, iters, converged, residual, rho = _care_core(A, B, Q, R)
+    residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
     return _certify(X, iters, converged, residual, rho, lambda Xf: _care_gain(B, R, Xf))
 
 
