@@ -58,13 +58,13 @@ def step_row(sc, number: int, repeats: int) -> dict:
 
 
 def single_row(sc, steps, repeats: int) -> dict:
-    from mpnc_jax.flight import flight_metrics, fly, fly_scan
+    from mpnc_jax.flight import flight_metrics, fly, fly_scan_jit
 
     spec = _spec(sc, steps)
     first = fly(spec, sc.s0)
     runs = [fly(spec, sc.s0).wall_seconds for _ in range(repeats)]
     m = flight_metrics(first.records, first.final, sc.plant.dt, sc.plant.u_limits)
-    compiled = jax.jit(fly_scan).lower(spec, sc.s0, jax.random.PRNGKey(0)).compile()
+    compiled = fly_scan_jit.lower(spec, sc.s0, jax.random.PRNGKey(0)).compile()   # fly's cached program
     med = statistics.median(runs)
     return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": first.compile_seconds,
             "per_flight_s": med, "n_steps": spec.n_steps, "cost": m["cost"], "crashed": m["crashed"],
@@ -73,6 +73,7 @@ def single_row(sc, steps, repeats: int) -> dict:
 
 
 def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
+    from mpnc_jax.compile import jit
     from mpnc_jax.flight import fly_scan
 
     spec = _spec(sc, steps)
@@ -87,7 +88,8 @@ def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
         return jnp.sum(recs.cost), final.code
 
     t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(one)).lower(masses).compile()
+    # mpnc_jax.compile.jit: the same per-program XLA options as the single flight's fly_scan_jit.
+    compiled = jit(jax.vmap(one)).lower(masses).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(masses))   # warm-up run
     runs = []

@@ -88,7 +88,7 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
     programs (:func:`benchmarks._common.jaxpr_flops`, Riccati while loops at
     ``while_trips`` iterations) and XLA's own (loops counted once) analysis.
     """
-    from mpnc_jax.flight import advance_chunk, flight_metrics, fly, init_flight, plan_chunk
+    from mpnc_jax.flight import advance_jit, flight_metrics, fly, init_jit, plan_jit
     from mpnc_jax.scenarios import flight_spec, make_controller
 
     opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
@@ -121,11 +121,11 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
         "epochs_skipped": int((~train_ok).sum()) if train_ok is not None else None,
     }
     # The compiled programs (in-memory compilation cache hit: fly compiled the same ones).
-    fs = jax.jit(init_flight)(spec, sc.s0, key)
+    fs = init_jit(spec, sc.s0, key)
     j0 = jnp.int32(0)
-    plan_c = jax.jit(plan_chunk).lower(spec, fs, j0).compile()
+    plan_c = plan_jit.lower(spec, fs, j0).compile()
     fs_p, _ = plan_c(spec, fs, j0)
-    adv_c = jax.jit(advance_chunk).lower(spec, fs_p, j0).compile()
+    adv_c = advance_jit.lower(spec, fs_p, j0).compile()
     mem = xla_memory_mb(plan_c)
     out["xla_update_mem_mb"] = mem.get("total_mb", float("nan"))
     out["xla_advance_mem_mb"] = xla_memory_mb(adv_c).get("total_mb", float("nan"))

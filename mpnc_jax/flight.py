@@ -20,6 +20,7 @@ Stage cost (eq. 3) is scored with ``CostWeights`` from :mod:`mpnc_jax.mpnc.cost`
 """
 from __future__ import annotations
 
+import concurrent.futures
 import time
 from typing import Any, NamedTuple
 
@@ -28,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from mpnc_jax.compile import jit
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
 from mpnc_jax.progress import Progress
@@ -148,10 +150,28 @@ def fly_scan(spec: FlightSpec, s0, key) -> tuple[StepRecord, Any, FlightState]:
     return _flatten_chunks(recs, spec.n_steps), pinfo, fs
 
 
-_init_jit = jax.jit(init_flight)
-_plan_jit = jax.jit(plan_chunk)
-_advance_jit = jax.jit(advance_chunk)
-_fly_scan_jit = jax.jit(fly_scan)
+#: The compiled programs :func:`fly` runs (``mpnc_jax.compile.jit``: per-program XLA
+#: options). Benchmarks lower these same objects, so they share fly's compile cache.
+init_jit = jit(init_flight)
+plan_jit = jit(plan_chunk)
+advance_jit = jit(advance_chunk)
+fly_scan_jit = jit(fly_scan)
+
+
+def _warm_up(spec: FlightSpec, fs: FlightState) -> None:
+    """Compile (and run once) the plan and advance programs, concurrently.
+
+    Each program is traced under the GIL, but XLA compiles without it, so the two
+    compiles overlap on a multi-core CPU (the flight state before and after a plan
+    has the same shapes, so advance can be warmed on ``fs``). Results are discarded;
+    the programs stay in the jit caches for the flight.
+    """
+    j0 = jnp.int32(0)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        futures = [pool.submit(lambda f=f: jax.block_until_ready(f(spec, fs, j0)))
+                   for f in (plan_jit, advance_jit)]
+        for fut in futures:
+            fut.result()   # re-raises a compile or run error from the worker
 
 
 def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None) -> FlightResult:
@@ -175,26 +195,24 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
         jit_whole = not progress
     if jit_whole:
         t0 = time.perf_counter()
-        jax.block_until_ready(_fly_scan_jit(spec, s0, key))
+        jax.block_until_ready(fly_scan_jit(spec, s0, key))
         t1 = time.perf_counter()
-        recs, pinfo, fs = jax.block_until_ready(_fly_scan_jit(spec, s0, key))
+        recs, pinfo, fs = jax.block_until_ready(fly_scan_jit(spec, s0, key))
         t2 = time.perf_counter()
         return FlightResult(recs, pinfo, fs, None, t2 - t1, max(t1 - t0 - (t2 - t1), 0.0))
 
     t0 = time.perf_counter()
-    fs = jax.block_until_ready(_init_jit(spec, s0, key))
-    j0 = jnp.int32(0)
-    warm, _ = jax.block_until_ready(_plan_jit(spec, fs, j0))  # compiles plan
-    jax.block_until_ready(_advance_jit(spec, warm, j0))  # compiles advance
+    fs = jax.block_until_ready(init_jit(spec, s0, key))
+    _warm_up(spec, fs)
     t1 = time.perf_counter()
     bar = Progress(spec.n_chunks, desc=progress if isinstance(progress, str) else "flight", enabled=bool(progress))
     pinfos, recs, lat = [], [], []
     for j in range(spec.n_chunks):
         jj = jnp.int32(j)
         ta = time.perf_counter()
-        fs, pinfo = jax.block_until_ready(_plan_jit(spec, fs, jj))
+        fs, pinfo = jax.block_until_ready(plan_jit(spec, fs, jj))
         lat.append(time.perf_counter() - ta)
-        fs, rec = _advance_jit(spec, fs, jj)
+        fs, rec = advance_jit(spec, fs, jj)
         pinfos.append(pinfo)
         recs.append(rec)
         bar.update(1, crashed=(int(fs.code) != 0) if j % 8 == 7 else None)

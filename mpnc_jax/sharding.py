@@ -35,6 +35,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from mpnc_jax.compile import jit
 
 AXIS = "batch"
 
@@ -70,7 +71,7 @@ def _compiled(fn: Callable, mesh: Mesh):
     if key not in _CACHE:
         rep = NamedSharding(mesh, P())
         bat = NamedSharding(mesh, P(AXIS))
-        _CACHE[key] = (jax.jit(jax.vmap(fn, in_axes=(None, 0)), in_shardings=(rep, bat), out_shardings=bat), rep, bat)
+        _CACHE[key] = (jit(jax.vmap(fn, in_axes=(None, 0)), in_shardings=(rep, bat), out_shardings=bat), rep, bat)
     return _CACHE[key]
 
 

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpnc_jax.compile import jit
 from mpnc_jax.flight import FlightSpec, fly_scan
 from mpnc_jax.progress import Progress
 from mpnc_jax.reference import PathTask, n_samples, paper_path
@@ -39,7 +40,7 @@ def batched_flights(sc, controller, speeds) -> tuple:
         recs, _, final = fly_scan(spec, sc.s0, jax.random.PRNGKey(0))
         return recs, final
 
-    return jax.jit(jax.vmap(one))(speeds)
+    return jit(jax.vmap(one))(speeds)
 
 
 def speed_sweep(names, speeds, *, out=None, progress=True):

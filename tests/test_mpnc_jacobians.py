@@ -353,9 +353,10 @@ def test_level3_later_epochs_solve_no_riccati(setup, level1, monkeypatch):
         text = str(jax.make_jaxpr(jax.value_and_grad(f, has_aux=True))(params))
         return len(calls), ("while" in text)
 
-    assert traced(FrozenPhiK().first) == (2, True)     # one solve in the step body + terminal
+    # one solve call site: the step body (the cost-to-go's P(x_N) is its (N+1)-th evaluation)
+    assert traced(FrozenPhiK().first) == (1, True)
     assert traced(FrozenPhiK().later) == (0, False)
-    assert traced(FrozenPhi().later) == (2, True)      # level 2 still re-solves K(x_k)
+    assert traced(FrozenPhi().later) == (1, True)      # level 2 still re-solves K(x_k)
     assert traced(ReuseOverlap().later) == (0, False)
 
 

@@ -1,4 +1,6 @@
 """Riccati, Stein/Lyapunov and Gauss-Jordan solvers against scipy / numpy / finite differences."""
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -520,10 +522,27 @@ def test_gj_solve_matches_numpy_and_vmaps():
     # Needs pivoting: zero leading entry.
     P = np.array([[0.0, 1.0], [1.0, 0.0]])
     np.testing.assert_allclose(gj_solve(P, np.array([2.0, 3.0])), [3.0, 2.0])
-    # Large n takes the fori_loop path.
+    # Both code paths (loop: the default; unrolled: explicit or inside `unrolled()`).
+    from mpnc_jax.linalg.solve import unrolled
+
+    ref = np.linalg.solve(A[2], B[2])
+    for unroll in (True, False):
+        np.testing.assert_allclose(gj_solve(A[2], B[2], unroll=unroll), ref, rtol=1e-9, atol=1e-11)
+
+    def has_loop(f):
+        # A fresh lambda each time: make_jaxpr caches traces per function object.
+        text = str(jax.make_jaxpr(lambda a, b: f(a, b))(A[2], B[2]))
+        return re.search(r"\b(scan|while)\[", text) is not None
+
+    assert has_loop(gj_solve)
+    with unrolled():
+        assert not has_loop(gj_solve)
+    assert has_loop(gj_solve)
+    # Large n keeps the loop even inside `unrolled()`.
     A40 = rng.normal(size=(40, 40))
     b40 = rng.normal(size=(40, 2))
-    np.testing.assert_allclose(gj_solve(A40, b40), np.linalg.solve(A40, b40), rtol=1e-8, atol=1e-10)
+    with unrolled():
+        np.testing.assert_allclose(gj_solve(A40, b40), np.linalg.solve(A40, b40), rtol=1e-8, atol=1e-10)
     assert not np.all(np.isfinite(gj_solve(np.zeros((2, 2)), np.ones(2))))
     with pytest.raises(ValueError):
         gj_solve(np.ones((2, 3)), np.ones(2))

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mpnc_jax.linalg.solve import unrolled
+
 __all__ = ["cpu_chunked", "CPU_CHUNK"]
 
 #: Chunk size for vmapped batches on CPU (None: never chunk). 64 systems of
@@ -49,19 +51,26 @@ def cpu_chunked(fun):
                 for a, b in zip(args, in_batched)]
         vf = jax.vmap(fun)
         chunk = _chunk_size()
-        if chunk is None or axis_size <= chunk:
-            out = vf(*args)
-        else:
-            n_chunks = -(-axis_size // chunk)
-            pad = n_chunks * chunk - axis_size
-
-            def split(a):
-                if pad:
-                    a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
-                return a.reshape((n_chunks, chunk) + a.shape[1:])
-
-            out = lax.map(lambda xs: vf(*xs), tuple(split(a) for a in args))
-            out = jax.tree.map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:axis_size], out)
+        with unrolled():   # wide batches: unrolled Gauss-Jordan steps (solve.py)
+            out = _run(vf, args, axis_size, chunk)
         return out, jax.tree.map(lambda _: True, out)
 
     return wrapped
+
+
+def _run(vf, args, axis_size: int, chunk: int | None):
+    """``vf(*args)`` on the whole batch, or as ``lax.map`` over padded chunks of ``chunk``."""
+    if chunk is None or axis_size <= chunk:
+        out = vf(*args)
+    else:
+        n_chunks = -(-axis_size // chunk)
+        pad = n_chunks * chunk - axis_size
+
+        def split(a):
+            if pad:
+                a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+            return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+        out = lax.map(lambda xs: vf(*xs), tuple(split(a) for a in args))
+        out = jax.tree.map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:axis_size], out)
+    return out

@@ -11,10 +11,13 @@ object with two per-epoch *rules* and a horizon-start hook:
 * ``strategy.begin_horizon(cache, k)``: how the previous horizon's cache is carried
   into the horizon that starts at sample ``k``.
 
-A rule provides ``matrices(plant, sdre, x, cached, valid) -> StepMatrices`` (the
-gain for the forward pass and ``Phi, Gamma`` for the backward pass),
-``advance(plant, s, u, mats) -> s_next`` and ``terminal(plant, sdre, x_N, P_cached) -> P``.
-No rule branches on a level: the level *is* the choice of objects.
+A rule provides ``matrices(plant, sdre, x, cached, valid, P_cached) -> (StepMatrices, P)``
+(the gain for the forward pass, ``Phi, Gamma`` for the backward pass, and the
+Riccati solution ``P`` of the same solve, or ``P_cached`` where the rule reuses
+the cache) and ``advance(plant, s, u, mats) -> s_next``. The rollout evaluates
+``matrices`` once more at ``x_N`` for the cost-to-go's ``P(x_N)``, in the same
+scan (one Riccati call site per program, not two). No rule branches on a level:
+the level *is* the choice of objects.
 
 Levels:
 
@@ -122,16 +125,11 @@ def _sdre_solve(sdre, Phi: jax.Array, Gamma: jax.Array, x: jax.Array):
 
 
 def _fresh(plant, sdre, x):
-    """``Phi, Gamma = sdc(x)`` and ``K(x)``, all without gradient (level 1 inputs)."""
+    """``Phi, Gamma = sdc(x)``, ``K(x)`` and ``P(x)``, all without gradient (level 1 inputs)."""
     xs = lax.stop_gradient(x)
     Phi, Gamma = plant.sdc(xs)
-    return StepMatrices(Phi, Gamma, _sdre_solve(sdre, Phi, Gamma, xs).K)
-
-
-def _fresh_P(plant, sdre, x):
-    xs = lax.stop_gradient(x)
-    Phi, Gamma = plant.sdc(xs)
-    return _sdre_solve(sdre, Phi, Gamma, xs).P
+    g = _sdre_solve(sdre, Phi, Gamma, xs)
+    return StepMatrices(Phi, Gamma, g.K), g.P
 
 
 # --------------------------------------------------------------------------- surrogate step
@@ -181,60 +179,56 @@ class _Rule(struct.PyTreeNode, abc.ABC):
     """How one epoch's rollout obtains its matrices and differentiates its steps."""
 
     @abc.abstractmethod
-    def matrices(self, plant, sdre, x, cached: StepMatrices, valid) -> StepMatrices: ...
+    def matrices(self, plant, sdre, x, cached: StepMatrices, valid, P_cached) -> tuple[StepMatrices, jax.Array]:
+        """``(StepMatrices, P)`` at controller state ``x``; ``P`` feeds the cost-to-go at ``x_N``."""
 
     def advance(self, plant, s, u, mats: StepMatrices):
         return surrogate_step(plant, s, u, mats.Phi, mats.Gamma)
-
-    def terminal(self, plant, sdre, x, P_cached):
-        return _fresh_P(plant, sdre, x)
 
 
 class _ExactRule(_Rule):
     """Everything differentiated: truth step, ``sdc``, Riccati (implicit VJP)."""
 
-    def matrices(self, plant, sdre, x, cached, valid):
+    def matrices(self, plant, sdre, x, cached, valid, P_cached):
         Phi, Gamma = plant.sdc(x)
-        return StepMatrices(Phi, Gamma, _sdre_solve(sdre, Phi, Gamma, x).K)
+        g = _sdre_solve(sdre, Phi, Gamma, x)
+        return StepMatrices(Phi, Gamma, g.K), g.P
 
     def advance(self, plant, s, u, mats):
         return plant.step(s, u)
 
-    def terminal(self, plant, sdre, x, P_cached):
-        Phi, Gamma = plant.sdc(x)
-        return _sdre_solve(sdre, Phi, Gamma, x).P
-
 
 class _FreshSurrogate(_Rule):
-    """Level 1: fresh ``sdc`` and Riccati each step, surrogate VJP, frozen gain."""
+    """Level 1: fresh ``sdc`` and Riccati each step, surrogate VJP, frozen gain (and ``P``)."""
 
-    def matrices(self, plant, sdre, x, cached, valid):
+    def matrices(self, plant, sdre, x, cached, valid, P_cached):
         return _fresh(plant, sdre, x)
 
 
 class _CachedPhi(_Rule):
-    """Level 2, later epochs: cached ``Phi, Gamma`` for the VJP, fresh gain ``K(x)``."""
+    """Level 2, later epochs: cached ``Phi, Gamma`` for the VJP, fresh gain ``K(x)`` (and ``P``)."""
 
-    def matrices(self, plant, sdre, x, cached, valid):
-        return StepMatrices(cached.Phi, cached.Gamma, _fresh(plant, sdre, x).K)
+    def matrices(self, plant, sdre, x, cached, valid, P_cached):
+        fresh, P = _fresh(plant, sdre, x)
+        return StepMatrices(cached.Phi, cached.Gamma, fresh.K), P
 
 
 class _CachedAll(_Rule):
     """Level 3, later epochs: cached ``Phi, Gamma, K`` and ``P``; no SDC, no Riccati."""
 
-    def matrices(self, plant, sdre, x, cached, valid):
-        return cached
-
-    def terminal(self, plant, sdre, x, P_cached):
-        return P_cached
+    def matrices(self, plant, sdre, x, cached, valid, P_cached):
+        return cached, P_cached
 
 
 class _CachedWhereValid(_Rule):
-    """Level 4, first epoch: cached matrices where ``valid``, fresh (level 1) elsewhere."""
+    """Level 4, first epoch: cached matrices where ``valid``, fresh (level 1) elsewhere.
 
-    def matrices(self, plant, sdre, x, cached, valid):
+    The cost-to-go's extra evaluation at ``x_N`` has ``valid`` False: ``P(x_N)`` is fresh.
+    """
+
+    def matrices(self, plant, sdre, x, cached, valid, P_cached):
         xs = lax.stop_gradient(x)
-        return lax.cond(valid, lambda: cached, lambda: _fresh(plant, sdre, xs))
+        return lax.cond(valid, lambda: (cached, P_cached), lambda: _fresh(plant, sdre, xs))
 
 
 # --------------------------------------------------------------------------- strategies

@@ -7,7 +7,12 @@
 
 ``K_k``, ``P_N`` and how each step is differentiated come from the per-epoch rule
 of a Jacobian strategy (``strategy.first`` / ``strategy.later``, see
-:mod:`mpnc_jax.mpnc.jacobians`); the loop is one ``lax.scan``.
+:mod:`mpnc_jax.mpnc.jacobians`); the loop is one ``lax.scan``. With the
+cost-to-go on, the scan runs ``N + 1`` evaluations of the rule's matrices: the
+last one, at ``x_N``, only supplies ``P_N`` (its stage cost is not counted and
+the state after it is discarded), so the program holds one SDC + Riccati call
+site instead of two (measured: the accurate update compiled in 9.6 s instead of
+11.8 s, ``benchmarks/RESULTS.md``), for one extra truth step per epoch.
 """
 from __future__ import annotations
 
@@ -60,28 +65,42 @@ def rollout(plant, task, policy, params, s0, k0, weights, sdre, cfg, rule, cache
     """
     N = cfg.horizon
     k0 = jnp.asarray(k0)
-    ks = k0 + jnp.arange(N, dtype=k0.dtype)
+    ctg = bool(cfg.use_cost_to_go)   # static switch, resolved at trace time
+    L = N + 1 if ctg else N          # scan length: + the terminal evaluation at x_N
+    ks = k0 + jnp.arange(L, dtype=k0.dtype)
     cached = StepMatrices(cache.Phi, cache.Gamma, cache.K)
+    valid = cache.valid
+    if ctg:   # a dummy, invalid cache entry for the terminal evaluation
+        cached = jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros_like(a[:1])]), cached)
+        valid = jnp.concatenate([valid, jnp.zeros((1,), valid.dtype)])
+    is_last = jnp.arange(L) == N
 
     def body(s, inp):
-        k, c_k, v_k = inp
+        k, c_k, v_k, last = inp
         x = plant.observe(s)
         e = task.tracking_error(x, k)
-        m = rule.matrices(plant, sdre, x, c_k, v_k)
+        m, P = rule.matrices(plant, sdre, x, c_k, v_k, cache.P)
         u = composite(cfg.alpha, policy(params, x, e), m.K, e)
-        s_next = rule.advance(plant, s, u, m)
-        return s_next, (stage_cost(plant, weights, e, u), m, x, u, e)
+        if ctg:
+            # The terminal evaluation steps the plant too (a select, not a lax.cond:
+            # measured, the cond version compiled 1.6 s slower), at zero control
+            # deviation, and keeps s_N: the extra step is discarded.
+            s_next = jnp.where(last, s, rule.advance(plant, s, jnp.where(last, jnp.zeros_like(u), u), m))
+        else:
+            s_next = rule.advance(plant, s, u, m)
+        return s_next, (stage_cost(plant, weights, e, u), m, P, x, u, e)
 
-    sN, (stage, mats, xs, us, es) = lax.scan(body, s0, (ks, cached, cache.valid))
-    xN = plant.observe(sN)
-    eN = task.tracking_error(xN, k0 + N)
-    if cfg.use_cost_to_go:   # static switch, resolved at trace time
-        P = rule.terminal(plant, sdre, xN, cache.P)
-        term = terminal_cost(P, eN)
+    sN, (stage, mats, Ps, xs, us, es) = lax.scan(body, s0, (ks, cached, valid, is_last))
+    if ctg:
+        P = Ps[N]
+        stage, mats, us = stage[:N], jax.tree.map(lambda a: a[:N], mats), us[:N]
+        term = terminal_cost(P, es[N])
     else:
+        xN = plant.observe(sN)
+        es = jnp.concatenate([es, task.tracking_error(xN, k0 + N)[None]])
+        xs = jnp.concatenate([xs, xN[None]])
         P = cache.P
         term = jnp.zeros((), stage.dtype)
     J = jnp.sum(stage) + term
-    aux = RolloutAux(stage, term, jnp.concatenate([xs, xN[None]]), us,
-                     jnp.concatenate([es, eN[None]]), mats, P, sN)
+    aux = RolloutAux(stage, term, xs, us, es, mats, P, sN)
     return J, aux

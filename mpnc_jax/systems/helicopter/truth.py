@@ -150,6 +150,16 @@ def with_qs_tail_inflow(p: HelicopterParams, s: jax.Array, wind_ned: jax.Array |
     return s.at[IDX_LAMBDA_T].set(tail_inflow_qs(p, s, wind_ned))
 
 
+#: ``deriv`` under ``jax.checkpoint``: reverse mode through :func:`step` saves each RK
+#: stage's inputs and recomputes the stage in the backward pass, instead of stacking
+#: the hundreds of scalar intermediates of the rotor and airframe as scan residuals.
+#: Measured (2-core VM, ``benchmarks/RESULTS.md``, "Compile time"): the VJP of one
+#: step compiled in 3.9 s instead of 5.7 s and ran in 489 us instead of 785 us; the
+#: accurate MPNC update compiled in 7.0 s instead of 9.6 s. Forward mode and plain
+#: evaluation are unchanged.
+_deriv_remat = jax.checkpoint(deriv)
+
+
 def step(p: HelicopterParams, s: jax.Array, c: jax.Array, wind_ned: jax.Array | None = None) -> jax.Array:
     """One sample ``p.dt`` with zero-order-hold command ``c``: ``p.n_substeps`` RK4 substeps.
 
@@ -168,7 +178,7 @@ def step(p: HelicopterParams, s: jax.Array, c: jax.Array, wind_ned: jax.Array | 
     def stage(carry, i):
         x0, acc, k = carry
         j = i % 4
-        k = deriv(p, x0 + a[j] * k, c, wind_ned)
+        k = _deriv_remat(p, x0 + a[j] * k, c, wind_ned)
         acc = acc + b[j] * k
         last = j == 3
         x0 = jnp.where(last, x0 + acc, x0)
