@@ -28,7 +28,19 @@ def main(argv=None) -> int:
     parser.add_argument("name", choices=sorted(REGISTRY), help="benchmark to run")
     parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     parser.add_argument("--out", default=None, help="directory for <name>.json and <name>.csv")
+    parser.add_argument("--cpu-devices", type=int, default=None,
+                        help="expose N CPU devices (jax_num_cpu_devices; set before JAX starts) so "
+                             "batched programs shard over them (flight batch rows, montecarlo)")
     args, extra = parser.parse_known_args(argv)
+
+    if args.cpu_devices is not None:
+        import jax
+
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            parser.error("--cpu-devices: JAX's backends already exist in this process")
+        jax.config.update("jax_num_cpu_devices", int(args.cpu_devices))
 
     import mpnc_jax
 

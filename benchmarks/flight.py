@@ -9,8 +9,10 @@ Measured in one process, on the paper's test path at 20 ft/s (450 samples of 0.0
   median of later calls (compiled program reused);
 * a vmapped batch of ``B`` flights (64; 8 in quick mode): the same SDRE controller
   (designed on the nominal plant) flying truth plants whose mass is perturbed
-  uniformly in +-10% (nominal inertia), one ``jit(vmap(fly_scan))`` program;
-  per-flight cost = batch time / B, against the single flight;
+  uniformly in +-10% (nominal inertia), one vmapped program sharded over all devices
+  (:func:`mpnc_jax.sharding.batch_map`; on one CPU device a plain ``jit(vmap)``;
+  ``python -m benchmarks flight --cpu-devices 2`` splits it over two CPU devices, one
+  per core); per-flight cost = batch time / B, against the single flight;
 * the python-control peer: ``benchmarks.peers.python_control_sdre_flight(sc)`` if
   that module provides it (written by the peers benchmark), the same SDRE flight
   as a Python loop calling ``control.dlqr`` each step around our jitted step;
@@ -72,37 +74,42 @@ def single_row(sc, steps, repeats: int) -> dict:
             "real_time_factor": spec.n_steps * sc.plant.dt / med}
 
 
-def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
-    from mpnc_jax.compile import jit
+def _mass_flight(shared, mass):
+    """One SDRE flight of ``shared = (spec, s0, key)`` on a truth plant of mass ``mass`` (slug)."""
     from mpnc_jax.flight import fly_scan
+
+    spec, s0, key = shared
+    truth = spec.truth.replace(params=spec.truth.params.replace(mass=mass))
+    recs, _, final = fly_scan(spec.replace(truth=truth), s0, key)
+    return jnp.sum(recs.cost), final.code
+
+
+def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
+    """``batch`` flights as one program, vmapped and sharded over all devices
+    (:func:`mpnc_jax.sharding.batch_map`; one device: a plain ``jit(vmap)``)."""
+    from mpnc_jax.sharding import batch_map, batch_mesh, compiled_memory
 
     spec = _spec(sc, steps)
     rng = np.random.default_rng(seed)
     m0 = float(sc.plant.params.mass)
-    masses = jnp.asarray(m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch)))
-    key = jax.random.PRNGKey(0)
-
-    def one(mass):
-        truth = spec.truth.replace(params=spec.truth.params.replace(mass=mass))
-        recs, _, final = fly_scan(spec.replace(truth=truth), sc.s0, key)
-        return jnp.sum(recs.cost), final.code
+    masses = m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch))
+    shared = (spec, sc.s0, jax.random.PRNGKey(0))
 
     t0 = time.perf_counter()
-    # mpnc_jax.compile.jit: the same per-program XLA options as the single flight's fly_scan_jit.
-    compiled = jit(jax.vmap(one)).lower(masses).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(masses))   # warm-up run
+    jax.block_until_ready(batch_map(_mass_flight, shared, masses))   # compile + first run
+    first = time.perf_counter() - t0
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        costs, codes = jax.block_until_ready(compiled(masses))
+        costs, codes = jax.block_until_ready(batch_map(_mass_flight, shared, masses))
         runs.append(time.perf_counter() - t0)
     med = statistics.median(runs)
     codes = np.asarray(codes)
-    return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": compile_s,
-            "per_flight_s": med / batch, "batch": batch, "n_steps": spec.n_steps,
+    mem = compiled_memory(_mass_flight, shared, masses) or {}
+    return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": max(first - med, 0.0),
+            "per_flight_s": med / batch, "batch": batch, "n_steps": spec.n_steps, "devices": batch_mesh().devices.size,
             "cost": float(np.median(np.asarray(costs))), "crashed_count": int((codes != 0).sum()),
-            "xla_mem_mb": xla_memory_mb(compiled).get("total_mb", float("nan"))}
+            "xla_mem_mb": sum(mem.values()) / 2 ** 20 if mem else float("nan")}
 
 
 def peer_row(sc, steps) -> dict:
@@ -148,8 +155,9 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
                        lambda: step_row(sc, number, a.repeats if quick else 7))
     r_one = store.run(f"sdre single|{steps_s}", {"task": "SDRE flight jit(fly_scan)", **base},
                       lambda: single_row(sc, a.steps, a.repeats))
-    r_batch = store.run(f"sdre batch|{steps_s}|{a.batch}",
-                        {"task": f"SDRE batch jit(vmap(fly_scan)) B={a.batch}", **base},
+    n_dev = len(jax.devices())
+    r_batch = store.run(f"sdre batch|{steps_s}|{a.batch}|devices={n_dev}",
+                        {"task": f"SDRE batch vmap(fly_scan) B={a.batch} on {n_dev} device(s)", **base},
                         lambda: batch_row(sc, a.steps, a.batch, a.repeats))
     notes = []
     try:
