@@ -1,7 +1,7 @@
 """CPU-friendly batching of small-matrix loops: ``vmap`` in chunks.
 
 Measured on the 2-core development VM (jax 0.10.2; ``benchmarks/RESULTS.md``,
-"Riccati"): a ``jit(vmap(solve_dare))`` over 1000 systems (n = 12) cost 197 us
+"Riccati: why chunks"): a ``jit(vmap(solve_dare))`` over 1000 systems (n = 12) cost 197 us
 per solve, while the same solves as ``lax.map`` over 20 chunks of a vmapped 50
 cost 85 us. Above a size threshold XLA:CPU splits every kernel of the batched
 doubling loop over its thread pool, and for kernels this small the hand-off
@@ -15,7 +15,11 @@ first item, so padding never produces NaN work), run as ``lax.map`` over
 vmapped chunks, and sliced back. Results are identical to plain ``vmap`` (same
 per-item arithmetic). On other backends (GPU: one wide batch is what it wants),
 for batches up to ``CPU_CHUNK``, or with ``CPU_CHUNK = None``, the rule is plain
-``vmap``. The backend is read when the batched program is traced.
+``vmap``. Inside the rule, Gauss-Jordan solves are traced unrolled
+(:func:`mpnc_jax.linalg.solve.unrolled`: 88 us per solve instead of 230 us
+looped, for that batch). The backend and ``CPU_CHUNK`` are read when the batched
+program is traced: changing ``CPU_CHUNK`` later does not touch programs already
+in a jit cache.
 
 ``custom_vmap`` functions are not differentiable; use :func:`cpu_chunked` only on
 non-differentiated primal computations (here: the inside of ``custom_vjp`` rules).
