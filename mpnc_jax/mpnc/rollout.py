@@ -73,15 +73,15 @@ def rollout(plant, task, policy, params, s0, k0, weights, sdre, cfg, rule, cache
     if ctg:   # a dummy, invalid cache entry for the terminal evaluation
         cached = jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros_like(a[:1])]), cached)
         valid = jnp.concatenate([valid, jnp.zeros((1,), valid.dtype)])
-    is_last = jnp.arange(L) == N
 
     def body(s, inp):
-        k, c_k, v_k, last = inp
+        k, c_k, v_k = inp
         x = plant.observe(s)
         e = task.tracking_error(x, k)
         m, P = rule.matrices(plant, sdre, x, c_k, v_k, cache.P)
         u = composite(cfg.alpha, policy(params, x, e), m.K, e)
         if ctg:
+            last = k == k0 + N
             # The terminal evaluation steps the plant too (a select, not a lax.cond:
             # measured, the cond version compiled 1.6 s slower), at zero control
             # deviation, and keeps s_N: the extra step is discarded.
@@ -90,7 +90,7 @@ def rollout(plant, task, policy, params, s0, k0, weights, sdre, cfg, rule, cache
             s_next = rule.advance(plant, s, u, m)
         return s_next, (stage_cost(plant, weights, e, u), m, P, x, u, e)
 
-    sN, (stage, mats, Ps, xs, us, es) = lax.scan(body, s0, (ks, cached, valid, is_last))
+    sN, (stage, mats, Ps, xs, us, es) = lax.scan(body, s0, (ks, cached, valid))
     if ctg:
         P = Ps[N]
         stage, mats, us = stage[:N], jax.tree.map(lambda a: a[:N], mats), us[:N]
