@@ -124,27 +124,26 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
     fs = init_jit(spec, sc.s0, key)
     j0 = jnp.int32(0)
     plan_c = plan_jit.lower(spec, fs, j0).compile()
-    fs_p, _ = plan_c(spec, fs, j0)
-    adv_c = advance_jit.lower(spec, fs_p, j0).compile()
+    adv_c = advance_jit.lower(spec, fs, j0).compile()   # a plan keeps the state's shapes: no run needed
     mem = xla_memory_mb(plan_c)
     out["xla_update_mem_mb"] = mem.get("total_mb", float("nan"))
     out["xla_advance_mem_mb"] = xla_memory_mb(adv_c).get("total_mb", float("nan"))
     out["peak_rss_mb"] = peak_rss_mb()
     if flops:
         try:
-            out.update(_flop_counts(spec, fs, fs_p, j0, plan_c, adv_c, while_trips, float(res.wall_seconds)))
+            out.update(_flop_counts(spec, fs, j0, plan_c, adv_c, while_trips, float(res.wall_seconds)))
         except Exception as exc:   # noqa: BLE001 - keep the timing row if the analysis fails
             out["flops_error"] = f"{type(exc).__name__}: {exc}"
     return out
 
 
-def _flop_counts(spec, fs, fs_p, j0, plan_c, adv_c, while_trips, wall):
+def _flop_counts(spec, fs, j0, plan_c, adv_c, while_trips, wall):
     from mpnc_jax.flight import advance_chunk, plan_chunk
 
     n_chunks = spec.n_chunks
     xp, xa = xla_cost(plan_c), xla_cost(adv_c)
     jp = jaxpr_flops(jax.make_jaxpr(plan_chunk)(spec, fs, j0), while_trips=while_trips)
-    ja = jaxpr_flops(jax.make_jaxpr(advance_chunk)(spec, fs_p, j0), while_trips=while_trips)
+    ja = jaxpr_flops(jax.make_jaxpr(advance_chunk)(spec, fs, j0), while_trips=while_trips)
     return {
         "gflops": n_chunks * (jp["flops"] + ja["flops"]) / 1e9,
         "gtranscendentals": n_chunks * (jp["transcendentals"] + ja["transcendentals"]) / 1e9,
