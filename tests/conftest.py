@@ -1,5 +1,22 @@
 """Strict settings for the whole suite: float64 and no silent rank promotion."""
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+# Helicopter fixtures shared by test_trim.py and test_helicopter_truth.py: the default
+# parameters and the hover trim at 100 ft, computed once per session.
+@pytest.fixture(scope="session")
+def params():
+    from mpnc_jax.systems.helicopter import HelicopterParams
+
+    return HelicopterParams()
+
+
+@pytest.fixture(scope="session")
+def hover(params):
+    from mpnc_jax.systems.helicopter import trim
+
+    return trim(params, 0.0, 100.0)

@@ -13,16 +13,6 @@ from mpnc_jax.systems.helicopter.rotor import asin_series, pitt_peters_Linv_appl
 DEG = math.pi / 180.0
 
 
-@pytest.fixture(scope="module")
-def params():
-    return H.HelicopterParams()
-
-
-@pytest.fixture(scope="module")
-def hover(params):
-    return H.trim(params, 0.0, 100.0)
-
-
 _step = jax.jit(H.step)  # parameters as an argument: one compile serves every mass
 
 

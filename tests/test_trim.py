@@ -12,16 +12,6 @@ DEG = math.pi / 180.0
 
 
 @pytest.fixture(scope="module")
-def params():
-    return H.HelicopterParams()
-
-
-@pytest.fixture(scope="module")
-def hover(params):
-    return H.trim(params, 0.0, 100.0)
-
-
-@pytest.fixture(scope="module")
 def report(params):
     return H.trim_report(params, 0.0, 100.0)
 
