@@ -27,8 +27,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.compile import jit
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
@@ -58,7 +58,7 @@ class StepRecord(NamedTuple):
     info: Any
 
 
-class FlightSpec(struct.PyTreeNode):
+class FlightSpec(pytree.PyTreeNode):
     """What to fly: truth plant, controller (with its model plant), task, weights, monitor."""
 
     truth: Any
@@ -67,7 +67,7 @@ class FlightSpec(struct.PyTreeNode):
     task: Any
     weights: CostWeights
     monitor: CrashMonitor
-    n_steps: int = struct.field(pytree_node=False)
+    n_steps: int = pytree.field(pytree_node=False)
 
     @property
     def n_chunks(self) -> int:

@@ -34,8 +34,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.flight import FlightSpec, fly, fly_scan
 from mpnc_jax.mpnc.cost import CostWeights
@@ -65,7 +65,7 @@ class FrozenMPNCController(Controller):
         return self.mpnc.act(plant, task, state, s, k)
 
 
-class MCSetup(struct.PyTreeNode):
+class MCSetup(pytree.PyTreeNode):
     """Everything a flight shares with the rest of its batch (replicated on every device)."""
 
     plant: HelicopterPlant
@@ -78,9 +78,9 @@ class MCSetup(struct.PyTreeNode):
     sigma: unc.Perturbation
     s0: jax.Array
     ctrl_key: jax.Array
-    n_steps: int = struct.field(pytree_node=False)
-    path_every: int = struct.field(pytree_node=False, default=5)
-    truncate: float = struct.field(pytree_node=False, default=2.0)
+    n_steps: int = pytree.field(pytree_node=False)
+    path_every: int = pytree.field(pytree_node=False, default=5)
+    truncate: float = pytree.field(pytree_node=False, default=2.0)
 
 
 def summarize(recs, final, dt: float, u_limits) -> dict:

@@ -61,8 +61,8 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.systems.base import Task
 from mpnc_jax.systems.helicopter.design import (
     IP, IPHI, IPSI, IQ, IR, ITHETA, IU, IV, IW, IX, IY, IZ, N_X, rotation_body_to_ned, safe_sinc,
@@ -175,7 +175,7 @@ def _fillet_geometry(corners: np.ndarray, radii: np.ndarray):
     return s_break, p0, t0, n0, kappa, psi0, dpsi, np.array(points)
 
 
-class ReferencePath(struct.PyTreeNode):
+class ReferencePath(pytree.PyTreeNode):
     """A filleted polyline flown with a trapezoidal speed profile; a frozen pytree.
 
     Leaves: ``speed`` (ft/s), ``ramp_accel`` (ft/s^2), ``hold`` (s, hover at the
@@ -195,7 +195,7 @@ class ReferencePath(struct.PyTreeNode):
     psi0: jax.Array      # (K,) desired heading at segment start, rad (unwrapped)
     dpsi: jax.Array      # (K,) heading change per ft of arc length, rad/ft
     waypoints: jax.Array  # (P, 3) numbered waypoints (junctions), NED ft
-    r_min: float = struct.field(pytree_node=False, default=50.0)
+    r_min: float = pytree.field(pytree_node=False, default=50.0)
 
     @property
     def length(self) -> jax.Array:
@@ -355,7 +355,7 @@ class PathTask(Task):
 
     path: ReferencePath
     trim_attitude: jax.Array  # (2,) theta_trim, phi_trim, rad
-    dt: float = struct.field(pytree_node=False, default=PAPER_DT)
+    dt: float = pytree.field(pytree_node=False, default=PAPER_DT)
 
     def desired(self, x, k):
         return desired_state(x, self.path.target(k * self.dt), (self.trim_attitude[0], self.trim_attitude[1]))

@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.feedback import LQController, SDREController, design_lq_gain
 from mpnc_jax.flight import FlightSpec, flight_metrics, fly, fly_scan
 from mpnc_jax.mpnc.cost import CostWeights
@@ -17,10 +17,10 @@ class DoubleIntegrator(Plant):
     """x+ = A x + B u, exact ZOH of a double integrator (dt = 0.1), with an optional unstable twist."""
 
     a: jax.Array  # scalar added to A[1, 1] (0: double integrator; > 0: more unstable)
-    n_state: int = struct.field(pytree_node=False, default=2)
-    n_x: int = struct.field(pytree_node=False, default=2)
-    n_u: int = struct.field(pytree_node=False, default=1)
-    dt: float = struct.field(pytree_node=False, default=0.1)
+    n_state: int = pytree.field(pytree_node=False, default=2)
+    n_x: int = pytree.field(pytree_node=False, default=2)
+    n_u: int = pytree.field(pytree_node=False, default=1)
+    dt: float = pytree.field(pytree_node=False, default=0.1)
 
     @property
     def u_trim(self):

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost, terminal_cost
 from mpnc_jax.systems.base import Plant
 
@@ -17,7 +17,7 @@ class LimitsOnly(Plant):
 
     u_trim: jax.Array
     u_limits: jax.Array
-    n_u: int = struct.field(pytree_node=False, default=3)
+    n_u: int = pytree.field(pytree_node=False, default=3)
 
     def step(self, s, u):
         raise NotImplementedError

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from flax import struct
 from jax.flatten_util import ravel_pytree
 
+from mpnc_jax import pytree
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.mpnc import jacobians as jac
 from mpnc_jax.mpnc.cost import CostWeights
@@ -51,11 +51,11 @@ class LagPlant(Plant):
     b1: float = 1.0
     b2: float = 0.8
     tau: float = 0.15
-    n_state: int = struct.field(pytree_node=False, default=5)
-    n_x: int = struct.field(pytree_node=False, default=3)
-    n_u: int = struct.field(pytree_node=False, default=2)
-    dt: float = struct.field(pytree_node=False, default=0.1)
-    substeps: int = struct.field(pytree_node=False, default=2)
+    n_state: int = pytree.field(pytree_node=False, default=5)
+    n_x: int = pytree.field(pytree_node=False, default=3)
+    n_u: int = pytree.field(pytree_node=False, default=2)
+    dt: float = pytree.field(pytree_node=False, default=0.1)
+    substeps: int = pytree.field(pytree_node=False, default=2)
 
     def _f(self, s, a_cmd):
         th, a1, om, z, a2 = s

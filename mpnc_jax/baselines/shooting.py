@@ -31,9 +31,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 from jax import lax
 
+from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost, terminal_cost
@@ -43,7 +43,7 @@ from mpnc_jax.mpnc.optim import delta_bar_delta
 __all__ = ["GradientRule", "ExactGradient", "SDCGradient", "ShootingState", "ShootingMPC"]
 
 
-class GradientRule(struct.PyTreeNode, abc.ABC):
+class GradientRule(pytree.PyTreeNode, abc.ABC):
     """How a shooting rollout is differentiated.
 
     ``advance(plant, s, u) -> s_next`` (one truth step) and
@@ -77,7 +77,7 @@ class SDCGradient(GradientRule):
         return surrogate_step(plant, s, u, Phi, Gamma)
 
 
-class ShootingState(struct.PyTreeNode):
+class ShootingState(pytree.PyTreeNode):
     """Controller state: ``U (N, n_u)`` current plan, ``k0 ()`` int32 sample it starts at."""
 
     U: jax.Array
@@ -95,11 +95,11 @@ class ShootingMPC(Controller):
 
     weights: CostWeights
     sdre: SDRE
-    horizon: int = struct.field(pytree_node=False, default=25)
-    epochs: int = struct.field(pytree_node=False, default=10)
-    use_cost_to_go: bool = struct.field(pytree_node=False, default=True)
-    gradient: GradientRule = struct.field(pytree_node=False, default=SDCGradient())
-    optimizer: Any = struct.field(pytree_node=False, default=None)
+    horizon: int = pytree.field(pytree_node=False, default=25)
+    epochs: int = pytree.field(pytree_node=False, default=10)
+    use_cost_to_go: bool = pytree.field(pytree_node=False, default=True)
+    gradient: GradientRule = pytree.field(pytree_node=False, default=SDCGradient())
+    optimizer: Any = pytree.field(pytree_node=False, default=None)
 
     def __post_init__(self):
         for name in ("horizon", "epochs"):

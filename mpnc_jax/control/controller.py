@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import abc
 
-from flax import struct
+from mpnc_jax import pytree
 
 
-class Controller(struct.PyTreeNode, abc.ABC, kw_only=True):
+class Controller(pytree.PyTreeNode, abc.ABC, kw_only=True):
     """Abstract controller; see the module docstring for the protocol."""
 
-    update_every: int = struct.field(pytree_node=False, default=1)
+    update_every: int = pytree.field(pytree_node=False, default=1)
 
     @abc.abstractmethod
     def init(self, plant, task, s0, key): ...

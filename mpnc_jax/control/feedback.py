@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.control.lqr import dlqr
 from mpnc_jax.control.sdre import sdre_gain
@@ -54,8 +54,8 @@ class HeadingLQController(Controller):
 
     K: jax.Array
     psi_design: jax.Array
-    psi_index: int = struct.field(pytree_node=False, default=8)
-    pos_index: tuple = struct.field(pytree_node=False, default=(9, 10))
+    psi_index: int = pytree.field(pytree_node=False, default=8)
+    pos_index: tuple = pytree.field(pytree_node=False, default=(9, 10))
 
     def init(self, plant, task, s0, key):
         return ()

@@ -29,8 +29,8 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.linalg.lyapunov import solve_lyapunov, solve_stein
 from mpnc_jax.linalg.riccati import solve_care_certified, solve_dare_certified
 
@@ -94,7 +94,7 @@ def sdre_gain(sdc_fn: SDCFn, x: jax.Array, Q: jax.Array, R: jax.Array, *,
     return SDREGain(K, P, sol.ok)
 
 
-class SDRE(struct.PyTreeNode):
+class SDRE(pytree.PyTreeNode):
     """Frozen SDRE design: weights, time domain and optional fallback gain.
 
     Attributes:
@@ -107,7 +107,7 @@ class SDRE(struct.PyTreeNode):
     Q: jax.Array
     R: jax.Array
     fallback_K: jax.Array | None = None
-    discrete: bool = struct.field(pytree_node=False, default=True)
+    discrete: bool = pytree.field(pytree_node=False, default=True)
 
     def gain(self, sdc_fn: SDCFn, x: jax.Array) -> SDREGain:
         """:func:`sdre_gain` with this design's settings."""

@@ -18,8 +18,8 @@ from typing import Any, Callable
 
 import jax
 import optax
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.mpnc.cost import CostWeights
@@ -42,8 +42,8 @@ class MPNCController(Controller):
     weights: CostWeights
     sdre: SDRE
     cfg: MPNCConfig
-    strategy: JacobianStrategy = struct.field(pytree_node=False, default=FrozenPhiK())
-    optimizer: Any = struct.field(pytree_node=False, default=None)
+    strategy: JacobianStrategy = pytree.field(pytree_node=False, default=FrozenPhiK())
+    optimizer: Any = pytree.field(pytree_node=False, default=None)
 
     def __post_init__(self):
         if self.update_every != self.cfg.update:

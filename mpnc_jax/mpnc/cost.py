@@ -15,10 +15,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+
+from mpnc_jax import pytree
 
 
-class CostWeights(struct.PyTreeNode):
+class CostWeights(pytree.PyTreeNode):
     """Weights of eq. 3: ``Q (n_x, n_x)``, ``R (n_u, n_u)``, ``R_sat (n_u, n_u)``.
 
     ``Q`` symmetric PSD, ``R`` symmetric PD (also the SDRE design weights),

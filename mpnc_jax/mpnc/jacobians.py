@@ -53,8 +53,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 from jax import lax
+
+from mpnc_jax import pytree
 
 __all__ = [
     "StepMatrices", "JacobianCache", "init_cache", "record_cache",
@@ -71,7 +72,7 @@ class StepMatrices(NamedTuple):
     K: jax.Array
 
 
-class JacobianCache(struct.PyTreeNode):
+class JacobianCache(pytree.PyTreeNode):
     """Matrices memorized over one horizon of ``N`` steps starting at sample ``k0``.
 
     ``Phi (N, n_x, n_x)``, ``Gamma (N, n_x, n_u)``, ``K (N, n_u, n_x)``: step ``j``
@@ -175,7 +176,7 @@ surrogate_step.defvjp(_surrogate_fwd, _surrogate_bwd)
 # --------------------------------------------------------------------------- per-epoch rules
 
 
-class _Rule(struct.PyTreeNode, abc.ABC):
+class _Rule(pytree.PyTreeNode, abc.ABC):
     """How one epoch's rollout obtains its matrices and differentiates its steps."""
 
     @abc.abstractmethod
@@ -234,7 +235,7 @@ class _CachedWhereValid(_Rule):
 # --------------------------------------------------------------------------- strategies
 
 
-class JacobianStrategy(struct.PyTreeNode, abc.ABC):
+class JacobianStrategy(pytree.PyTreeNode, abc.ABC):
     """A simplification level: first-epoch rule, later-epoch rule, horizon-start hook."""
 
     @property

@@ -19,7 +19,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
-from flax import struct
+
+from mpnc_jax import pytree
 
 
 def concat_features(x: jax.Array, e: jax.Array) -> jax.Array:
@@ -69,7 +70,7 @@ class MLP(nn.Module):
                         param_dtype=dt, dtype=dt, name="out")(h)
 
 
-class Policy(struct.PyTreeNode):
+class Policy(pytree.PyTreeNode):
     """The network ``Nnet(x, e; w)`` with its feature map and scales.
 
     Fields:
@@ -79,8 +80,8 @@ class Policy(struct.PyTreeNode):
       u_scale: ``(n_u,)`` or scalar; output in control units, ``u_scale * MLP``.
     """
 
-    net: MLP = struct.field(pytree_node=False)
-    features: Callable = struct.field(pytree_node=False, default=concat_features)
+    net: MLP = pytree.field(pytree_node=False)
+    features: Callable = pytree.field(pytree_node=False, default=concat_features)
     z_scale: jax.Array = 1.0
     u_scale: jax.Array = 1.0
 

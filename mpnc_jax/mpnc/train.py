@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 from jax import lax
 
+from mpnc_jax import pytree
 from mpnc_jax.mpnc.jacobians import JacobianCache, JacobianStrategy, init_cache, record_cache
 from mpnc_jax.mpnc.rollout import rollout
 
@@ -36,7 +36,7 @@ def _concrete_float(a):
         return None
 
 
-class MPNCConfig(struct.PyTreeNode):
+class MPNCConfig(pytree.PyTreeNode):
     """MPNC settings. Counts are static; ``alpha`` is a leaf (changing it does not recompile).
 
     hidden: hidden tanh units (paper: 50, 200). horizon: N samples per horizon.
@@ -51,12 +51,12 @@ class MPNCConfig(struct.PyTreeNode):
     see ``mpnc_jax.scenarios.HELICOPTER_DBD`` for how the helicopter's were chosen.
     """
 
-    hidden: int = struct.field(pytree_node=False, default=50)
-    horizon: int = struct.field(pytree_node=False, default=25)
-    update: int = struct.field(pytree_node=False, default=5)
-    epochs: int = struct.field(pytree_node=False, default=10)
+    hidden: int = pytree.field(pytree_node=False, default=50)
+    horizon: int = pytree.field(pytree_node=False, default=25)
+    update: int = pytree.field(pytree_node=False, default=5)
+    epochs: int = pytree.field(pytree_node=False, default=10)
     alpha: Any = 0.7
-    use_cost_to_go: bool = struct.field(pytree_node=False, default=True)
+    use_cost_to_go: bool = pytree.field(pytree_node=False, default=True)
 
     def __post_init__(self):
         for name in ("hidden", "horizon", "update", "epochs"):
@@ -72,7 +72,7 @@ class MPNCConfig(struct.PyTreeNode):
             raise ValueError(f"MPNCConfig: alpha must lie in [0, 1], got {self.alpha!r}")
 
 
-class TrainState(struct.PyTreeNode):
+class TrainState(pytree.PyTreeNode):
     """Carried from update to update: network ``params``, ``opt_state``, Jacobian ``cache``."""
 
     params: Any
@@ -80,7 +80,7 @@ class TrainState(struct.PyTreeNode):
     cache: JacobianCache
 
 
-class UpdateInfo(struct.PyTreeNode):
+class UpdateInfo(pytree.PyTreeNode):
     """Per-update record, one entry per epoch.
 
     costs: (E,) rollout cost J at each epoch (before its optimizer step).

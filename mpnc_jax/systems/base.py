@@ -20,10 +20,11 @@ import abc
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+
+from mpnc_jax import pytree
 
 
-class Plant(struct.PyTreeNode, abc.ABC):
+class Plant(pytree.PyTreeNode, abc.ABC):
     """Abstract discrete-time plant with an SDC design model in controller space."""
 
     # Required attributes of a concrete plant (static fields or properties):
@@ -52,7 +53,7 @@ class Plant(struct.PyTreeNode, abc.ABC):
         return c - jnp.clip(c, -self.u_limits, self.u_limits)
 
 
-class Task(struct.PyTreeNode, abc.ABC):
+class Task(pytree.PyTreeNode, abc.ABC):
     """What the plant must track: desired state and tracking error, in controller space.
 
     ``desired(x, k)`` returns ``x_des (n_x,)`` at sample ``k`` (an int or traced int),

@@ -7,7 +7,8 @@ names are ``CRASH_REASONS[code]``. Pure and jittable.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from flax import struct
+
+from mpnc_jax import pytree
 
 CRASH_REASONS = (
     "none",
@@ -20,7 +21,7 @@ CRASH_REASONS = (
 CRASH_NONFINITE, CRASH_GROUND, CRASH_ATTITUDE, CRASH_TRACKING, CRASH_ENVELOPE = 1, 2, 3, 4, 5
 
 
-class CrashMonitor(struct.PyTreeNode):
+class CrashMonitor(pytree.PyTreeNode):
     """Generic crash test: non-finite truth state, or tracking error norm too large.
 
     ``max_error``: bound on ``||e||_2`` over the components ``error_index`` of the
@@ -29,7 +30,7 @@ class CrashMonitor(struct.PyTreeNode):
     """
 
     max_error: float = 1e6
-    error_index: tuple | None = struct.field(pytree_node=False, default=None)
+    error_index: tuple | None = pytree.field(pytree_node=False, default=None)
 
     def check(self, s, x, e):
         """Return an int32 crash code (0 = fine) for truth state ``s``, controller state ``x``, error ``e``."""

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.sdc import auto_sdc
 from mpnc_jax.linalg.discretize import discretize
 from mpnc_jax.systems.base import Plant
@@ -44,18 +44,18 @@ def rk4_step(f, x, u, dt, n_substeps: int = 1):
 class Pendulum(Plant):
     """Torque-driven inverted pendulum (SI units). Parameters are pytree leaves."""
 
-    g: jax.Array = struct.field(default_factory=lambda: jnp.asarray(9.81))     # m/s^2
-    length: jax.Array = struct.field(default_factory=lambda: jnp.asarray(1.0))  # m
-    mass: jax.Array = struct.field(default_factory=lambda: jnp.asarray(1.0))    # kg
-    damping: jax.Array = struct.field(default_factory=lambda: jnp.asarray(0.1))  # N m s
-    u_trim: jax.Array = struct.field(default_factory=lambda: jnp.zeros((1,)))
-    u_limits: jax.Array = struct.field(default_factory=lambda: jnp.full((1,), 15.0))  # N m
-    n_state: int = struct.field(pytree_node=False, default=2)
-    n_x: int = struct.field(pytree_node=False, default=2)
-    n_u: int = struct.field(pytree_node=False, default=1)
-    dt: float = struct.field(pytree_node=False, default=0.02)  # s
-    n_substeps: int = struct.field(pytree_node=False, default=2)
-    sdc_nodes: int = struct.field(pytree_node=False, default=8)
+    g: jax.Array = pytree.field(default_factory=lambda: jnp.asarray(9.81))     # m/s^2
+    length: jax.Array = pytree.field(default_factory=lambda: jnp.asarray(1.0))  # m
+    mass: jax.Array = pytree.field(default_factory=lambda: jnp.asarray(1.0))    # kg
+    damping: jax.Array = pytree.field(default_factory=lambda: jnp.asarray(0.1))  # N m s
+    u_trim: jax.Array = pytree.field(default_factory=lambda: jnp.zeros((1,)))
+    u_limits: jax.Array = pytree.field(default_factory=lambda: jnp.full((1,), 15.0))  # N m
+    n_state: int = pytree.field(pytree_node=False, default=2)
+    n_x: int = pytree.field(pytree_node=False, default=2)
+    n_u: int = pytree.field(pytree_node=False, default=1)
+    dt: float = pytree.field(pytree_node=False, default=0.02)  # s
+    n_substeps: int = pytree.field(pytree_node=False, default=2)
+    sdc_nodes: int = pytree.field(pytree_node=False, default=8)
 
     def vector_field(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """Continuous dynamics ``x' = f(x, u)`` (2,), u the torque deviation (1,), no saturation."""

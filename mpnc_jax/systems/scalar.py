@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.systems.base import Plant
 
 __all__ = ["ScalarPlant", "scalar_transition"]
@@ -28,12 +28,12 @@ def scalar_transition(x: jax.Array, u: jax.Array) -> jax.Array:
 class ScalarPlant(Plant):
     """Scalar plant; truth state = controller state (n_state = n_x = n_u = 1), dt = 1."""
 
-    u_trim: jax.Array = struct.field(default_factory=lambda: jnp.zeros((1,)))
-    u_limits: jax.Array = struct.field(default_factory=lambda: jnp.full((1,), 10.0))
-    n_state: int = struct.field(pytree_node=False, default=1)
-    n_x: int = struct.field(pytree_node=False, default=1)
-    n_u: int = struct.field(pytree_node=False, default=1)
-    dt: float = struct.field(pytree_node=False, default=1.0)
+    u_trim: jax.Array = pytree.field(default_factory=lambda: jnp.zeros((1,)))
+    u_limits: jax.Array = pytree.field(default_factory=lambda: jnp.full((1,), 10.0))
+    n_state: int = pytree.field(pytree_node=False, default=1)
+    n_x: int = pytree.field(pytree_node=False, default=1)
+    n_u: int = pytree.field(pytree_node=False, default=1)
+    dt: float = pytree.field(pytree_node=False, default=1.0)
 
     def transition(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """Design map without saturation, ``x+ = f(x, u)`` with u the deviation from trim."""

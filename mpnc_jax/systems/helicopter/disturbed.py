@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.systems.base import Plant
 from mpnc_jax.systems.helicopter import design, truth
@@ -52,9 +52,9 @@ class DisturbedHelicopter(Plant):
     wind: WindModel
     key: jax.Array
 
-    n_state: int = struct.field(pytree_node=False, default=N_TRUTH + N_FILTER + 1)
-    n_x: int = struct.field(pytree_node=False, default=12)
-    n_u: int = struct.field(pytree_node=False, default=truth.N_U)
+    n_state: int = pytree.field(pytree_node=False, default=N_TRUTH + N_FILTER + 1)
+    n_x: int = pytree.field(pytree_node=False, default=12)
+    n_u: int = pytree.field(pytree_node=False, default=truth.N_U)
 
     @property
     def dt(self) -> float:
@@ -102,7 +102,7 @@ class TruthSliceController(Controller):
     """Pass only the first ``n`` truth states to ``inner`` (so its model plant can integrate them)."""
 
     inner: Controller
-    n: int = struct.field(pytree_node=False, default=N_TRUTH)
+    n: int = pytree.field(pytree_node=False, default=N_TRUTH)
 
     @classmethod
     def wrap(cls, inner: Controller, n: int = N_TRUTH) -> "TruthSliceController":

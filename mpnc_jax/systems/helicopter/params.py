@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import math
 
-from flax import struct
+from mpnc_jax import pytree
 
 G_FTPS2 = 32.174  # standard gravity, ft/s^2
 _DEG = math.pi / 180.0
 
 
-@struct.dataclass
+@pytree.dataclass
 class HelicopterParams:
     """Frozen parameter set; every field is a float (pytree leaf) unless marked static.
 
@@ -165,8 +165,8 @@ class HelicopterParams:
     limit_thetaT: float = 45.0 * _DEG
 
     # integration / discretisation (static)
-    dt: float = struct.field(pytree_node=False, default=0.097)
-    n_substeps: int = struct.field(pytree_node=False, default=2)
-    n_psi: int = struct.field(pytree_node=False, default=8)
-    n_r: int = struct.field(pytree_node=False, default=6)
-    tail_inflow_dynamic: bool = struct.field(pytree_node=False, default=False)
+    dt: float = pytree.field(pytree_node=False, default=0.097)
+    n_substeps: int = pytree.field(pytree_node=False, default=2)
+    n_psi: int = pytree.field(pytree_node=False, default=8)
+    n_r: int = pytree.field(pytree_node=False, default=6)
+    tail_inflow_dynamic: bool = pytree.field(pytree_node=False, default=False)

@@ -21,8 +21,8 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.systems.envelope import (
     CRASH_ATTITUDE,
     CRASH_ENVELOPE,
@@ -53,9 +53,9 @@ class HelicopterPlant(Plant):
     s_trim: jax.Array
     B_r: jax.Array
 
-    n_state: int = struct.field(pytree_node=False, default=truth.N_STATE)
-    n_x: int = struct.field(pytree_node=False, default=12)
-    n_u: int = struct.field(pytree_node=False, default=truth.N_U)
+    n_state: int = pytree.field(pytree_node=False, default=truth.N_STATE)
+    n_x: int = pytree.field(pytree_node=False, default=12)
+    n_u: int = pytree.field(pytree_node=False, default=truth.N_U)
 
     @property
     def dt(self) -> float:

@@ -29,8 +29,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mpnc_jax import pytree
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 MULTIPLIERS = ("mass", "Ixx", "Iyy", "Izz", "lift_slope", "tau_servo")
@@ -39,7 +39,7 @@ _POS_X = ("r_hub_x", "r_tr_x", "r_fus_x", "r_stab_x", "r_fin_x")
 _POS_Z = ("r_hub_z", "r_tr_z", "r_fus_z", "r_stab_z", "r_fin_z")
 
 
-@struct.dataclass
+@pytree.dataclass
 class Perturbation:
     """Multipliers (1 = nominal) and additive CG offsets (ft, 0 = nominal)."""
 

@@ -43,7 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
-from flax import struct
+
+from mpnc_jax import pytree
 
 KT_TO_FTPS = 1.6878098571
 #: W20 (kt) per MIL-F-8785C turbulence level.
@@ -113,7 +114,7 @@ def discretize_noise(A, B, dt):
     return Ad, Ld, 0.5 * (P + P.T)
 
 
-class WindModel(struct.PyTreeNode):
+class WindModel(pytree.PyTreeNode):
     """Frozen wind description (all leaves; one compiled program serves every level).
 
     ``Ad (5,5)``, ``Ld (5,5)``: discrete Dryden filter; ``C (3,5)`` filter output to
