@@ -33,6 +33,31 @@ def test_expm_special_cases():
         expm(np.ones((2, 3)))
 
 
+def test_expm_derivatives_match_scipy_frechet():
+    """jvp (custom rule), grad (its transpose) and vmapped jvp against scipy.linalg.expm_frechet,
+    at norms needing 0 to 5 squarings (the forward pass's while_loop vs the rule's masked loop)."""
+    rng = np.random.default_rng(4)
+    As = [rng.normal(size=(5, 5)) * sc for sc in (0.05, 1.0, 4.0, 20.0)]
+    Es = [rng.normal(size=(5, 5)) for _ in As]
+    for A, E in zip(As, Es):
+        ref_exp, ref_L = sl.expm_frechet(A, E)
+        val, L = jax.jvp(expm, (A,), (E,))
+        scale = np.linalg.norm(ref_L) * max(1.0, np.linalg.norm(A, 1))
+        np.testing.assert_allclose(val, ref_exp, rtol=1e-12 * max(1.0, np.linalg.norm(A, 1)))
+        assert np.linalg.norm(np.asarray(L) - ref_L) <= 1e-11 * scale
+        # reverse mode: <W, L(A, E)> = <grad_A <W, expm(A)>, E>
+        W = rng.normal(size=A.shape)
+        g = jax.grad(lambda M: jnp.sum(W * expm(M)))(A)
+        np.testing.assert_allclose(np.sum(np.asarray(g) * E), np.sum(W * ref_L), rtol=1e-10)
+    Lb = jax.vmap(lambda A, E: jax.jvp(expm, (A,), (E,))[1])(np.stack(As), np.stack(Es))
+    for A, E, L in zip(As, Es, Lb):
+        ref_L = sl.expm_frechet(A, E)[1]
+        assert np.linalg.norm(np.asarray(L) - ref_L) <= 1e-11 * np.linalg.norm(ref_L) * max(1.0, np.linalg.norm(A, 1))
+    # beyond the cap the tangent is NaN like the value
+    val, L = jax.jvp(lambda M: expm(M, max_squarings=2), (np.eye(2) * 100.0,), (np.eye(2),))
+    assert np.all(np.isnan(val)) and np.all(np.isnan(L))
+
+
 def test_discretize_matches_cont2discrete():
     rng = np.random.default_rng(1)
     for n, m, dt in [(4, 2, 0.01), (12, 4, 0.097), (3, 1, 1.0)]:

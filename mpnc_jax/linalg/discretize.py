@@ -5,9 +5,12 @@
 beside another batched LU (see :mod:`mpnc_jax.linalg.solve`). :func:`expm` here
 is the same algorithm family (Higham 2005 scaling and squaring with the
 degree-13 Pade approximant) with the Pade system solved by ``gj_solve``. The
-number of squarings is data dependent but applied through a fixed-length loop
-with ``jnp.where`` so the function stays reverse-mode differentiable and
-vmappable.
+number of squarings is data dependent: the forward pass runs exactly those
+squarings in a ``while_loop``; a ``custom_jvp`` gives the Frechet derivative by
+the same recurrence over a fixed-length masked loop, so ``grad`` works too.
+(Until session 3 the forward pass also ran all ``MAX_SQUARINGS`` = 20 steps
+masked with ``jnp.where``: for the helicopter's design model, which needs 3,
+17 wasted 16x16 products per SDC evaluation.)
 """
 from __future__ import annotations
 
@@ -44,6 +47,46 @@ def _pade13(A: jax.Array) -> jax.Array:
     return gj_solve(V - U, V + U)
 
 
+def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
+    """Squarings ``s`` (int32) with ``||A / 2^s||_1 <= theta_13``; ``max_squarings + 1`` means too large."""
+    norm1 = jnp.max(jnp.sum(jnp.abs(lax.stop_gradient(A)), axis=0))
+    s = jnp.ceil(jnp.log2(jnp.maximum(norm1, jnp.finfo(A.dtype).tiny) / _THETA13))
+    return jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _expm(A: jax.Array, max_squarings: int) -> jax.Array:
+    """Primal: exactly ``s`` squarings in a ``while_loop`` (no work for the unused ones)."""
+    s = _scaling(A, max_squarings)
+    R = _pade13(A / (2.0 ** s).astype(A.dtype))
+    _, R = lax.while_loop(lambda c: c[0] < jnp.minimum(s, max_squarings),
+                          lambda c: (c[0] + 1, c[1] @ c[1]), (jnp.zeros((), jnp.int32), R))
+    return jnp.where(s <= max_squarings, R, jnp.nan)
+
+
+@_expm.defjvp
+def _expm_jvp(max_squarings, primals, tangents):
+    """Frechet derivative by the same scaling and squaring: ``(R, L) <- (R R, R L + L R)``.
+
+    A fixed-length ``fori_loop`` (a ``scan``) with ``where`` on the step count, so the
+    tangent map is linear in ``dA`` through a loop JAX can transpose (reverse mode);
+    only differentiated programs pay for the ``max_squarings`` iterations.
+    """
+    (A,), (dA,) = primals, tangents
+    s = _scaling(A, max_squarings)
+    scale = 1.0 / (2.0 ** s).astype(A.dtype)
+    R, L = jax.jvp(_pade13, (A * scale,), (dA * scale,))
+
+    def square(i, c):
+        R, L = c
+        do = i < s
+        return jnp.where(do, R @ R, R), jnp.where(do, R @ L + L @ R, L)
+
+    R, L = lax.fori_loop(0, max_squarings, square, (R, L))
+    ok = s <= max_squarings
+    return jnp.where(ok, R, jnp.nan), jnp.where(ok, L, jnp.nan)
+
+
 @functools.partial(jax.jit, static_argnames=("max_squarings",))
 def expm(A: jax.Array, *, max_squarings: int = MAX_SQUARINGS) -> jax.Array:
     """Matrix exponential of a square (n, n) matrix, no LAPACK.
@@ -57,22 +100,18 @@ def expm(A: jax.Array, *, max_squarings: int = MAX_SQUARINGS) -> jax.Array:
     Returns:
       ``exp(A)``, (n, n). Matches ``scipy.linalg.expm`` to ~1e-15 relative in
       float64 on well-scaled inputs.
+
+    Cost: the forward pass does only the ``s`` squarings the input needs (a
+    ``while_loop``; under ``vmap`` the batch's largest ``s``). Derivatives
+    (``custom_jvp``, so ``jvp``, ``grad`` and ``vjp`` all work) run the Frechet
+    recurrence over a fixed ``max_squarings`` steps, masked past ``s``.
     """
     A = jnp.asarray(A)
     if not jnp.issubdtype(A.dtype, jnp.inexact):
         A = A.astype(jnp.result_type(float))
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"expm: A must be square (n, n), got shape {A.shape}")
-    norm1 = jnp.max(jnp.sum(jnp.abs(lax.stop_gradient(A)), axis=0))
-    s = jnp.ceil(jnp.log2(jnp.maximum(norm1, jnp.finfo(A.dtype).tiny) / _THETA13))
-    s = jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
-    R = _pade13(A / (2.0 ** s).astype(A.dtype))
-
-    def square(i, R):
-        return jnp.where(i < s, R @ R, R)
-
-    R = lax.fori_loop(0, max_squarings, square, R)
-    return jnp.where(s <= max_squarings, R, jnp.nan)
+    return _expm(A, int(max_squarings))
 
 
 def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
