@@ -17,6 +17,10 @@ Measured in one process, on the paper's test path at 20 ft/s (450 samples of 0.0
   that module provides it (written by the peers benchmark), the same SDRE flight
   as a Python loop calling ``control.dlqr`` each step around our jitted step;
   skipped with a note otherwise;
+* context rows: the same single flight and batch with the constant-gain LQ
+  controller (no SDC evaluation, no Riccati solve), and a note with what the SDRE
+  adds per sample, single and batched, and the batch ratio the SDRE flight could
+  reach at most if its Riccati solves were free;
 * memory: XLA memory analysis of the compiled single and batch programs, and the
   process peak RSS.
 
@@ -38,10 +42,10 @@ import numpy as np
 from benchmarks._common import RowStore, peak_rss_mb, time_fn, xla_cost, xla_memory_mb
 
 
-def _spec(sc, steps):
+def _spec(sc, steps, controller="sdre"):
     from mpnc_jax.scenarios import flight_spec, make_controller
 
-    spec = flight_spec(sc, make_controller("sdre", sc))
+    spec = flight_spec(sc, make_controller(controller, sc))
     if steps is not None:
         spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
     return spec
@@ -59,10 +63,10 @@ def step_row(sc, number: int, repeats: int) -> dict:
             "calls": number * repeats}
 
 
-def single_row(sc, steps, repeats: int) -> dict:
+def single_row(sc, steps, repeats: int, controller="sdre") -> dict:
     from mpnc_jax.flight import flight_metrics, fly, fly_scan_jit
 
-    spec = _spec(sc, steps)
+    spec = _spec(sc, steps, controller)
     first = fly(spec, sc.s0)
     runs = [fly(spec, sc.s0).wall_seconds for _ in range(repeats)]
     m = flight_metrics(first.records, first.final, sc.plant.dt, sc.plant.u_limits)
@@ -84,12 +88,12 @@ def _mass_flight(shared, mass):
     return jnp.sum(recs.cost), final.code
 
 
-def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0) -> dict:
+def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0, controller="sdre") -> dict:
     """``batch`` flights as one program, vmapped and sharded over all devices
     (:func:`mpnc_jax.sharding.batch_map`; one device: a plain ``jit(vmap)``)."""
     from mpnc_jax.sharding import batch_map, batch_mesh, compiled_memory
 
-    spec = _spec(sc, steps)
+    spec = _spec(sc, steps, controller)
     rng = np.random.default_rng(seed)
     m0 = float(sc.plant.params.mass)
     masses = m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch))
@@ -149,7 +153,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     sc = helicopter_scenario(20.0)
     steps_s = a.steps if a.steps is not None else "all"
     base = {"speed_ftps": 20.0, "steps": steps_s}
-    store = RowStore(out, "flight", progress_desc="flight", total=4)
+    store = RowStore(out, "flight", progress_desc="flight", total=6)
     number = 20 if quick else 500
     r_step = store.run(f"truth step|{steps_s}", {"task": "truth step jit(plant.step)", **base},
                        lambda: step_row(sc, number, a.repeats if quick else 7))
@@ -159,6 +163,13 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     r_batch = store.run(f"sdre batch|{steps_s}|{a.batch}|devices={n_dev}",
                         {"task": f"SDRE batch vmap(fly_scan) B={a.batch} on {n_dev} device(s)", **base},
                         lambda: batch_row(sc, a.steps, a.batch, a.repeats))
+    # context: the same single flight and batch with the constant-gain LQ controller
+    # (no SDC evaluation, no Riccati solve): how far batching goes without the DARE
+    r_lq1 = store.run(f"lq single|{steps_s}", {"task": "context: LQ flight jit(fly_scan) (no Riccati)", **base},
+                      lambda: single_row(sc, a.steps, a.repeats, controller="lq"))
+    r_lqb = store.run(f"lq batch|{steps_s}|{a.batch}|devices={n_dev}",
+                      {"task": f"context: LQ batch B={a.batch} on {n_dev} device(s)", **base},
+                      lambda: batch_row(sc, a.steps, a.batch, a.repeats, controller="lq"))
     notes = []
     try:
         import benchmarks.peers as _peers
@@ -175,7 +186,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         r_peer = {"task": "python-control loop (control.dlqr per step)", "status": "skipped", "error": why, **base}
         notes.append(f"python-control peer skipped: {why}")
     store.close()
-    rows = [r_step, r_one, r_batch, r_peer]
+    rows = [r_step, r_one, r_batch, r_peer, r_lq1, r_lqb]
     one = r_one.get("median_s") if r_one.get("status") == "ok" else None
     if one:
         r_one["goal"], r_one["met"] = "single flight < 0.25 s", one < 0.25
@@ -183,6 +194,18 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         if r_batch.get("status") == "ok":
             ratio = one / r_batch["per_flight_s"]
             r_batch["ratio"], r_batch["goal"], r_batch["met"] = ratio, "single / per-flight >= 10", ratio >= 10
+        if r_lq1.get("status") == "ok" and r_lqb.get("status") == "ok":
+            r_lqb["ratio"] = r_lq1["median_s"] / r_lqb["per_flight_s"]
+            if r_batch.get("status") == "ok":
+                # per flight-sample, what the SDRE adds over LQ (SDC + certified DARE), single and batched
+                n = r_one.get("n_steps") or 450
+                d1 = (one - r_lq1["median_s"]) / n
+                db = (r_batch["per_flight_s"] - r_lqb["per_flight_s"]) / n
+                notes.append(f"SDRE minus LQ per sample: single {d1 * 1e6:.0f} us, batched {db * 1e6:.0f} us per "
+                             f"flight (ratio {d1 / db:.2f}); LQ per sample: single "
+                             f"{r_lq1['median_s'] / n * 1e6:.0f} us, batched {r_lqb['per_flight_s'] / n * 1e6:.0f} us. "
+                             f"With a free Riccati solve the SDRE batch ratio could reach at most "
+                             f"{one / r_lqb['per_flight_s']:.1f}x on {n_dev} device(s).")
         if r_peer.get("status") == "ok":
             ratio = r_peer["median_s"] / one
             r_peer["ratio"], r_peer["goal"], r_peer["met"] = ratio, "peer / ours >= 5", ratio >= 5

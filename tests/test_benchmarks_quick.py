@@ -126,3 +126,5 @@ def test_flight_quick_via_dispatcher(out, capsys):
     assert tasks[0].startswith("truth step") and "batch" in tasks[2]
     assert all(r["status"] in ("ok", "skipped") for r in rep["rows"])
     assert rep["rows"][2]["per_flight_s"] > 0 and (out / "flight.csv").exists()
+    assert tasks[4].startswith("context: LQ flight") and "LQ batch" in tasks[5]
+    assert any(n.startswith("SDRE minus LQ per sample") for n in rep["notes"])
