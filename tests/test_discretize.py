@@ -108,3 +108,15 @@ def test_discretize_vmaps_and_validates():
         discretize(A[0], B[0].T, 0.1)
     text = jax.jit(jax.vmap(discretize, in_axes=(0, 0, None))).lower(A, B, 0.1).as_text()
     assert "lapack" not in text.lower()
+
+
+def test_expm_wide_batch_takes_the_chunked_path():
+    """A vmapped batch above batching.CPU_CHUNK (150 > 64: padded chunks, unrolled Pade solve)
+    equals scipy item by item, including items needing different numbers of squarings."""
+    rng = np.random.default_rng(5)
+    scales = np.repeat(10.0 ** np.linspace(-3, 1.2, 15), 10)
+    Ms = rng.normal(size=(150, 7, 7)) * scales[:, None, None]
+    E = np.asarray(jax.jit(jax.vmap(expm))(Ms))
+    for M, e in zip(Ms, E):
+        ref = sl.expm(M)
+        assert np.linalg.norm(e - ref) <= 1e-12 * np.linalg.norm(ref) * max(1.0, np.linalg.norm(M, 1))

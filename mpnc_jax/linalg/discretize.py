@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.solve import gj_solve
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
@@ -54,14 +55,27 @@ def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
     return jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
-def _expm(A: jax.Array, max_squarings: int) -> jax.Array:
-    """Primal: exactly ``s`` squarings in a ``while_loop`` (no work for the unused ones)."""
+def _expm_primal(A: jax.Array, max_squarings: int) -> jax.Array:
+    """Exactly ``s`` squarings in a ``while_loop`` (no work for the unused ones)."""
     s = _scaling(A, max_squarings)
     R = _pade13(A / (2.0 ** s).astype(A.dtype))
     _, R = lax.while_loop(lambda c: c[0] < jnp.minimum(s, max_squarings),
                           lambda c: (c[0] + 1, c[1] @ c[1]), (jnp.zeros((), jnp.int32), R))
     return jnp.where(s <= max_squarings, R, jnp.nan)
+
+
+@functools.lru_cache(maxsize=None)
+def _expm_chunked(max_squarings: int):
+    """:func:`_expm_primal` at a fixed cap with the chunked CPU vmap rule (``batching.py``):
+    under ``vmap`` its Pade solve is traced unrolled (measured for the helicopter's
+    16 x 16 exponentials in a batch of 64: 19.7 -> 10.3 us each; RESULTS.md, session 3)."""
+    return cpu_chunked(functools.partial(_expm_primal, max_squarings=max_squarings))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _expm(A: jax.Array, max_squarings: int) -> jax.Array:
+    """Primal (never differentiated itself: derivatives come from :func:`_expm_jvp`)."""
+    return _expm_chunked(max_squarings)(A)
 
 
 @_expm.defjvp
