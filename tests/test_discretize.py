@@ -31,6 +31,10 @@ def test_expm_special_cases():
     assert np.all(np.isnan(expm(np.eye(2) * 1e8, max_squarings=4)))
     with pytest.raises(ValueError):
         expm(np.ones((2, 3)))
+    with pytest.raises(ValueError, match="real"):
+        expm(np.eye(2) * 1j)
+    with pytest.raises(ValueError, match="max_squarings"):
+        expm(np.eye(2), max_squarings=-1)
 
 
 def test_expm_derivatives_match_scipy_frechet():
@@ -53,9 +57,13 @@ def test_expm_derivatives_match_scipy_frechet():
     for A, E, L in zip(As, Es, Lb):
         ref_L = sl.expm_frechet(A, E)[1]
         assert np.linalg.norm(np.asarray(L) - ref_L) <= 1e-11 * np.linalg.norm(ref_L) * max(1.0, np.linalg.norm(A, 1))
-    # beyond the cap the tangent is NaN like the value
-    val, L = jax.jvp(lambda M: expm(M, max_squarings=2), (np.eye(2) * 100.0,), (np.eye(2),))
+    # beyond the cap the tangent is NaN like the value, and so is the gradient (reverse
+    # mode of a masked tangent would otherwise read zeros); a rotation keeps exp finite
+    rot = np.array([[0.0, 100.0], [-100.0, 0.0]])
+    val, L = jax.jvp(lambda M: expm(M, max_squarings=2), (rot,), (np.eye(2),))
     assert np.all(np.isnan(val)) and np.all(np.isnan(L))
+    assert np.all(np.isnan(jax.grad(lambda M: jnp.sum(expm(M, max_squarings=2)))(rot)))
+    assert np.all(np.isfinite(jax.grad(lambda M: jnp.sum(expm(M, max_squarings=5)))(rot)))
 
 
 def test_discretize_matches_cont2discrete():

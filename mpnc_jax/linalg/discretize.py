@@ -98,7 +98,9 @@ def _expm_jvp(max_squarings, primals, tangents):
 
     R, L = lax.fori_loop(0, max_squarings, square, (R, L))
     ok = s <= max_squarings
-    return jnp.where(ok, R, jnp.nan), jnp.where(ok, L, jnp.nan)
+    # NaN by multiplication, not jnp.where: a where's transpose would hand reverse mode
+    # a zero (plausible, wrong) cotangent past the cap; a NaN factor transposes to NaN.
+    return jnp.where(ok, R, jnp.nan), L * jnp.where(ok, 1.0, jnp.nan).astype(L.dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("max_squarings",))
@@ -121,10 +123,14 @@ def expm(A: jax.Array, *, max_squarings: int = MAX_SQUARINGS) -> jax.Array:
     recurrence over a fixed ``max_squarings`` steps, masked past ``s``.
     """
     A = jnp.asarray(A)
+    if jnp.issubdtype(A.dtype, jnp.complexfloating):
+        raise ValueError(f"expm: A must be real, got dtype {A.dtype}")
     if not jnp.issubdtype(A.dtype, jnp.inexact):
         A = A.astype(jnp.result_type(float))
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"expm: A must be square (n, n), got shape {A.shape}")
+    if int(max_squarings) < 0:
+        raise ValueError(f"expm: max_squarings must be >= 0, got {max_squarings}")
     return _expm(A, int(max_squarings))
 
 
