@@ -18,6 +18,9 @@ accurate rule's program in about one run in three of
 registered with ``register_pytree_with_keys``, whose structures compare the
 registered type, so classes never alias (tested in ``tests/test_pytree.py``).
 
+Instances serialize with ``flax.serialization`` (``to_bytes`` / ``from_bytes``,
+``to_state_dict``) over their leaf fields, as ``flax.struct`` objects do.
+
 Unflattening does not call ``__init__`` (nor ``__post_init__``): JAX rebuilds
 objects with placeholder leaves (tracers, ``None`` in ``in_axes`` trees), which
 a validating constructor must not see. Validation runs when a user constructs
@@ -76,10 +79,32 @@ def dataclass(cls=None, **kwargs):
         return obj
 
     jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    _register_serialization(cls, data)
     if not hasattr(cls, "replace"):
         cls.replace = _replace
     setattr(cls, _MARK, True)
     return cls
+
+
+def _register_serialization(cls, data: tuple[str, ...]) -> None:
+    """``flax.serialization`` state dicts over the leaf fields, as ``flax.struct`` registers them
+    (so ``to_bytes`` / ``from_bytes`` / ``to_state_dict`` keep working on these classes)."""
+    from flax import serialization
+
+    def to_state_dict(obj):
+        return {n: serialization.to_state_dict(getattr(obj, n)) for n in data}
+
+    def from_state_dict(obj, state):
+        state = dict(state)
+        missing = [n for n in data if n not in state]
+        if missing:
+            raise ValueError(f"{cls.__name__}: state dict lacks field(s) {missing}")
+        updates = {n: serialization.from_state_dict(getattr(obj, n), state.pop(n), name=n) for n in data}
+        if state:
+            raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(state)} in state dict")
+        return dataclasses.replace(obj, **updates)
+
+    serialization.register_serialization_state(cls, to_state_dict, from_state_dict)
 
 
 class PyTreeNode:

@@ -88,3 +88,22 @@ def test_frozen_replace_validates_unflatten_does_not():
     out = jax.vmap(lambda c: c.alpha * 2.0, in_axes=(MPNCConfig(4, 6, 2, 1, alpha=0),))(
         cfg.replace(alpha=jnp.array([0.1, 0.2])))
     np.testing.assert_allclose(np.asarray(out), [0.2, 0.4])
+
+
+def test_flax_serialization_round_trip():
+    from flax import serialization
+
+    from mpnc_jax.mpnc.cost import CostWeights
+
+    w = CostWeights.create(np.diag([1.0, 2.0]), np.eye(1) * 0.5, np.eye(1) * 3.0)
+    state = serialization.to_state_dict(w)
+    assert isinstance(state, dict) and set(state) == {"Q", "R", "R_sat"}
+    template = CostWeights.create(np.eye(2), np.eye(1), np.zeros((1, 1)))
+    back = serialization.from_bytes(template, serialization.to_bytes(w))
+    assert type(back) is CostWeights
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(w)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    a = serialization.from_state_dict(_A(jnp.zeros(3), 7), {"x": np.arange(3.0)})
+    assert a.n == 7 and a.x.tolist() == [0.0, 1.0, 2.0]            # static fields come from the target
+    with pytest.raises(ValueError, match="lacks"):
+        serialization.from_state_dict(_A(), {})
