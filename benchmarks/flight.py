@@ -79,7 +79,7 @@ def single_row(sc, steps, repeats: int, controller="sdre") -> dict:
 
 
 def _mass_flight(shared, mass):
-    """One SDRE flight of ``shared = (spec, s0, key)`` on a truth plant of mass ``mass`` (slug)."""
+    """One flight of ``shared = (spec, s0, key)`` on a truth plant of mass ``mass`` (slug)."""
     from mpnc_jax.flight import fly_scan
 
     spec, s0, key = shared

@@ -12,23 +12,12 @@ analysis in ``benchmarks/RESULTS.md`` (session 3).
 """
 from __future__ import annotations
 
-import statistics
-import time
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-
-def _median(f, *args, repeats=3):
-    jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+from benchmarks._common import time_fn
 
 
 def main(batch: int = 64) -> dict:
@@ -74,7 +63,7 @@ def main(batch: int = 64) -> dict:
     print(f"batch {batch} x {T} samples; doubling iterations median {out['doubling_iterations_median']:.0f}")
     for name, fn, args in parts:
         with unrolled():
-            t = _median(jit(over_samples(fn)), *args)
+            t = time_fn(jit(over_samples(fn)), *args, repeats=3)["median_s"]
         out[name] = t / T / batch * 1e6
         print(f"  {name:34s} {out[name]:7.2f} us per system", flush=True)
     return out

@@ -32,6 +32,7 @@ import dataclasses
 from typing import Any
 
 import jax
+from flax import serialization
 from jax.tree_util import GetAttrKey
 
 __all__ = ["PyTreeNode", "dataclass", "field"]
@@ -89,7 +90,6 @@ def dataclass(cls=None, **kwargs):
 def _register_serialization(cls, data: tuple[str, ...]) -> None:
     """``flax.serialization`` state dicts over the leaf fields, as ``flax.struct`` registers them
     (so ``to_bytes`` / ``from_bytes`` / ``to_state_dict`` keep working on these classes)."""
-    from flax import serialization
 
     def to_state_dict(obj):
         return {n: serialization.to_state_dict(getattr(obj, n)) for n in data}
@@ -118,6 +118,4 @@ class PyTreeNode:
         super().__init_subclass__()
         dataclass(cls, **kwargs)
 
-    def replace(self, **updates):
-        """A copy with the given fields replaced (runs ``__init__`` and its validation)."""
-        return dataclasses.replace(self, **updates)
+    replace = _replace

@@ -35,6 +35,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
 from mpnc_jax.compile import jit
 
 AXIS = "batch"
