@@ -1,8 +1,10 @@
-"""Benchmark dispatcher: ``python -m benchmarks <name> [--quick] [--out DIR]``.
+"""Benchmark dispatcher: ``python -m benchmarks <name> [--quick] [--out DIR] [options]``.
 
-Each benchmark is a module with ``run(quick: bool) -> dict`` returning
-``{"rows": [...], "columns": [...], "notes": [...]}``; the dispatcher adds the
+Each benchmark is a module with ``run(quick, out, argv) -> dict`` returning
+``{"rows": [...], "columns": [...], "notes": [...]}`` and, where it has options of
+its own, ``options(quick) -> argparse.ArgumentParser``. The dispatcher adds the
 machine info, prints a markdown table and, with ``--out``, writes JSON + CSV.
+``python -m benchmarks NAME --help`` says what NAME measures and lists its options.
 Register new benchmarks in ``REGISTRY`` (name -> module path).
 """
 from __future__ import annotations
@@ -20,27 +22,61 @@ REGISTRY: dict[str, str] = {
     "levels": "benchmarks.levels",
     "grid": "benchmarks.grid",
     "peers": "benchmarks.peers",
+    "startup": "benchmarks.startup",
 }
 
 
+def _common_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("options of every benchmark")
+    g.add_argument("--quick", action="store_true", help="tiny sizes (smoke test, as CI runs it)")
+    g.add_argument("--out", default=None, metavar="DIR",
+                   help="directory for <name>.json and <name>.csv (rows written as they complete; a rerun resumes)")
+    g.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                   help="expose N CPU devices (jax_num_cpu_devices; set before JAX starts) so batched "
+                        "programs shard over them (flight batch rows, montecarlo)")
+    return p
+
+
+def benchmark_help(name: str) -> str:
+    """What benchmark ``name`` measures (its module docstring) and all its options."""
+    module = importlib.import_module(REGISTRY[name])
+    parents = [_common_parser()]
+    if hasattr(module, "options"):
+        parents.append(module.options(False))
+    p = argparse.ArgumentParser(prog=f"python -m benchmarks {name}", parents=parents,
+                                description=(module.__doc__ or "").strip(),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    text = p.format_help()
+    if not hasattr(module, "options"):
+        text += "\n(no options of its own)\n"
+    return text
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
-    parser.add_argument("name", choices=sorted(REGISTRY), help="benchmark to run")
-    parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
-    parser.add_argument("--out", default=None, help="directory for <name>.json and <name>.csv")
-    parser.add_argument("--cpu-devices", type=int, default=None,
-                        help="expose N CPU devices (jax_num_cpu_devices; set before JAX starts) so "
-                             "batched programs shard over them (flight batch rows, montecarlo)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    listing = "\n".join(f"  {n:<11s} {(importlib.import_module(m).__doc__ or '').strip().splitlines()[0]}"
+                        for n, m in REGISTRY.items()) if ("-h" in argv or "--help" in argv) else ""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0],
+                                     parents=[_common_parser()], add_help=False,
+                                     epilog="benchmarks:\n" + listing if listing else None,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-h", "--help", action="store_true", help="show this help (or NAME --help for one)")
+    parser.add_argument("name", nargs="?", choices=list(REGISTRY), help="benchmark to run")
     args, extra = parser.parse_known_args(argv)
+    if args.help:
+        print(benchmark_help(args.name) if args.name else parser.format_help())
+        raise SystemExit(0)
+    if args.name is None:
+        parser.error("give a benchmark name: " + ", ".join(REGISTRY))
 
     if args.cpu_devices is not None:
         import jax
 
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            parser.error("--cpu-devices: JAX's backends already exist in this process")
-        jax.config.update("jax_num_cpu_devices", int(args.cpu_devices))
+        try:
+            jax.config.update("jax_num_cpu_devices", int(args.cpu_devices))
+        except RuntimeError as err:   # JAX refuses once its backends exist
+            parser.error(f"--cpu-devices: {err}")
 
     import mpnc_jax
 
@@ -48,8 +84,6 @@ def main(argv=None) -> int:
     from benchmarks import _common
 
     module = importlib.import_module(REGISTRY[args.name])
-    # Benchmarks whose run() takes ``out`` / ``argv`` get the output directory (rows
-    # written as they complete, resume) and their own options (e.g. --steps).
     params = inspect.signature(module.run).parameters
     kwargs = {}
     if "out" in params:

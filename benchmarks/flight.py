@@ -142,12 +142,20 @@ def peer_row(sc, steps) -> dict:
     return {"median_s": wall, "per_flight_s": wall}
 
 
+def options(quick: bool = False) -> argparse.ArgumentParser:
+    """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks flight", add_help=False)
+    p.add_argument("--steps", type=int, default=20 if quick else None,
+                   help="samples per flight (default: the whole path; quick 20)")
+    p.add_argument("--batch", type=int, default=8 if quick else 64,
+                   help="flights in the vmapped batch row (default 64; quick 8)")
+    p.add_argument("--repeats", type=int, default=2 if quick else 5,
+                   help="timed repeats after the compiling call (default 5; quick 2)")
+    return p
+
+
 def run(quick: bool = False, out=None, argv=()) -> dict:
-    p = argparse.ArgumentParser(prog="python -m benchmarks flight")
-    p.add_argument("--steps", type=int, default=20 if quick else None)
-    p.add_argument("--batch", type=int, default=8 if quick else 64)
-    p.add_argument("--repeats", type=int, default=2 if quick else 5)
-    a = p.parse_args(list(argv))
+    a = options(quick).parse_args(list(argv or []))
     from mpnc_jax.scenarios import helicopter_scenario
 
     sc = helicopter_scenario(20.0)

@@ -50,15 +50,23 @@ def sdre_row(sc, steps) -> dict:
             "n_steps": spec.n_steps}
 
 
+def options(quick: bool = False) -> argparse.ArgumentParser:
+    """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
+    p = argparse.ArgumentParser(prog="python -m benchmarks grid", add_help=False)
+    p.add_argument("--hidden", default="16" if quick else "50,200", help="comma list of hidden sizes "
+                   "(default 50,200; quick 16)")
+    p.add_argument("--hu", default="4/2" if quick else "10/2,25/5,50/10",
+                   help="comma list of horizon/update pairs (default 10/2,25/5,50/10; quick 4/2)")
+    p.add_argument("--phi", default="on,off", help="cost-to-go settings, on and/or off (default on,off)")
+    p.add_argument("--epochs", type=int, default=2 if quick else 10, help="epochs per horizon (default 10; quick 2)")
+    p.add_argument("--steps", type=int, default=12 if quick else None,
+                   help="samples per flight (default: the whole path; quick 12)")
+    p.add_argument("--level", default="3", help="simplification level (default 3)")
+    return p
+
+
 def run(quick: bool = False, out=None, argv=()) -> dict:
-    p = argparse.ArgumentParser(prog="python -m benchmarks grid")
-    p.add_argument("--hidden", default="16" if quick else "50,200")
-    p.add_argument("--hu", default="4/2" if quick else "10/2,25/5,50/10")
-    p.add_argument("--phi", default="on,off")
-    p.add_argument("--epochs", type=int, default=2 if quick else 10)
-    p.add_argument("--steps", type=int, default=12 if quick else None)
-    p.add_argument("--level", default="3")
-    a = p.parse_args(list(argv))
+    a = options(quick).parse_args(list(argv or []))
     hiddens = [int(h) for h in a.hidden.split(",")]
     hus = [tuple(int(v) for v in s.split("/")) for s in a.hu.split(",")]
     phis = [s.strip() == "on" for s in a.phi.split(",")]

@@ -111,6 +111,13 @@ def plot(rows, path) -> None:
     plt.close(fig)
 
 
+def options(quick: bool = False):
+    """The same options as ``python -m benchmarks mpnc``."""
+    from benchmarks.mpnc import options as mpnc_options
+
+    return mpnc_options(quick, prog="levels")
+
+
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = parse_options(argv, quick)
     sc = scenario()

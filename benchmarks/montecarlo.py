@@ -61,22 +61,23 @@ def _scaling(B: int, steps: int) -> dict:
     return {"t_1dev_s": t1, "t_2dev_s": t2, "speedup": t1 / t2, "efficiency": t1 / t2 / 2.0}
 
 
-def _options(argv):
+def options(quick: bool = False):
+    """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m benchmarks montecarlo")
+    p = argparse.ArgumentParser(prog="python -m benchmarks montecarlo", add_help=False)
     p.add_argument("--batches", default=None, help="comma list of batch sizes (default 1,16,64,256,1024; quick 1,16)")
     p.add_argument("--steps", type=int, default=None, help="samples per flight (default: full path; quick 40)")
     p.add_argument("--controllers", default="sdre,mpnc-frozen", help="comma list (default sdre,mpnc-frozen)")
     p.add_argument("--scaling-batch", type=int, default=None, help="batch of the 1 -> 2 device run (0: skip)")
-    return p.parse_args(argv or [])
+    return p
 
 
-def run(quick: bool = False, argv=None) -> dict:
+def run(quick: bool = False, out=None, argv=None) -> dict:
     from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc
     from mpnc_jax.scenarios import helicopter_scenario
 
-    o = _options(argv)
+    o = options(quick).parse_args(list(argv or []))
     sc = helicopter_scenario(20.0)
     steps = o.steps or (40 if quick else sc.n_steps)
     batches = tuple(int(b) for b in o.batches.split(",")) if o.batches else ((1, 16) if quick else (1, 16, 64, 256, 1024))

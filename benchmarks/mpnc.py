@@ -155,13 +155,21 @@ def _flop_counts(spec, fs, j0, plan_c, adv_c, while_trips, wall):
     }
 
 
-def parse_options(argv, quick: bool, *, levels_default=LEVEL_NAMES) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m benchmarks mpnc|levels")
-    p.add_argument("--levels", default=",".join(levels_default))
-    p.add_argument("--steps", type=int, default=QUICK_STEPS if quick else None)
+def options(quick: bool = False, *, levels_default=LEVEL_NAMES, prog="mpnc") -> argparse.ArgumentParser:
+    """The options of ``mpnc`` and ``levels`` (the dispatcher adds --quick, --out, --cpu-devices)."""
+    p = argparse.ArgumentParser(prog=f"python -m benchmarks {prog}", add_help=False)
+    p.add_argument("--levels", default=",".join(levels_default),
+                   help=f"comma list of levels (default {','.join(levels_default)})")
+    p.add_argument("--steps", type=int, default=QUICK_STEPS if quick else None,
+                   help=f"samples per flight (default: the whole path; quick {QUICK_STEPS})")
     for k in ("hidden", "horizon", "update", "epochs"):
-        p.add_argument(f"--{k}", type=int, default=(QUICK if quick else PAPER)[k])
-    a = p.parse_args(list(argv))
+        p.add_argument(f"--{k}", type=int, default=(QUICK if quick else PAPER)[k],
+                       help=f"MPNC {k} (default {PAPER[k]}; quick {QUICK[k]})")
+    return p
+
+
+def parse_options(argv, quick: bool, *, levels_default=LEVEL_NAMES) -> argparse.Namespace:
+    a = options(quick, levels_default=levels_default).parse_args(list(argv or []))
     a.levels = [s.strip() for s in a.levels.split(",") if s.strip()]
     return a
 

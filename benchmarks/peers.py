@@ -382,6 +382,17 @@ def _missing(module: str, exc: Exception) -> dict:
     return {"cost": "skipped", "skipped": f"{pkg} not installed ({exc}); pip install -e '.[peers]'"}
 
 
+def options(quick: bool = False) -> argparse.ArgumentParser:
+    """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks peers", add_help=False)
+    ap.add_argument("--steps", type=int, default=None,
+                    help=f"samples to fly (default: the whole path; quick {QUICK_STEPS})")
+    ap.add_argument("--epochs", type=int, default=None, help=f"MPNC epochs (default 10; quick {QUICK_EPOCHS})")
+    ap.add_argument("--only", default=None, help="comma list of row keys: sdre-jax, sdre-control, mpnc, nmpc, "
+                    "pure-net, pure-net-slow, shooting, shooting-exact (default: all but the last)")
+    return ap
+
+
 def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     """Run the peer comparison; ``out`` (from ``--out``) makes rows resumable (``peers.jsonl``).
 
@@ -395,11 +406,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     from mpnc_jax.mpnc.optim import delta_bar_delta
     from mpnc_jax.scenarios import HELICOPTER_DBD, helicopter_mpnc, helicopter_scenario, make_controller
 
-    ap = argparse.ArgumentParser(prog="python -m benchmarks peers")
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--only", default=None)
-    opts = ap.parse_args(argv or [])
+    opts = options(quick).parse_args(list(argv or []))
 
     t0 = time.perf_counter()
     sc = helicopter_scenario(20.0)

@@ -3,12 +3,27 @@
     mpnc trim [--speed FT_S] [--altitude FT] [--json]
     mpnc fly --controller {lq,lq-heading,sdre,mpnc} [--speed FT_S] [--out DIR] [MPNC options]
     mpnc compare [--controllers sdre,mpnc] [--speed FT_S] [--out DIR] [MPNC options]
-    mpnc sweep [--controllers lq,lq-heading,sdre] [--speeds 6:30:2] [--out DIR]
-    mpnc montecarlo --controller C --n N --wind LEVEL[,LEVEL] --uncertainty S --out DIR
-    mpnc montecarlo --controller C --n N --wind {none,light,moderate,severe}[,...] --uncertainty SCALE
-                    --seed S [--chunk M] [--steps K] --out DIR [MPNC options]
+    mpnc sweep [--controllers lq,lq-heading,sdre] [--speeds 6:40:2] [--out DIR]
+    mpnc montecarlo --controller C --n N [--wind LEVEL[,LEVEL]] [--uncertainty S] --out DIR [MPNC options]
 
 All commands run in float64 (the CLI turns on ``jax_enable_x64`` at start-up).
+
+Every argument is checked before any expensive work (trim, compile, flight); a
+bad one gets a single ``mpnc <command>: error: ...`` line on stderr. ``--out`` is
+created and tested for writing at start, and results are written as soon as
+they exist (each flight's JSON and trajectory first, plots after them), so a
+later failure loses nothing computed.
+
+Compilation cache: JAX's persistent compilation cache is on by default, in
+``$MPNC_CACHE_DIR`` or else ``$XDG_CACHE_HOME/mpnc_jax/jax`` (``~/.cache/mpnc_jax/jax``);
+``--cache-dir DIR`` moves it, ``--no-cache`` or ``MPNC_CACHE_DIR=off`` turns it off.
+One status line says where it is.
+
+Exit status: 0 done (every flight flown to the end); 1 failed (trim did not
+converge, or an error while running); 2 usage error (nothing was run);
+3 done, but a ``fly``/``compare`` flight crashed or left the envelope (its
+results are written all the same). ``sweep`` and ``montecarlo`` report crashes
+as results and exit 0.
 """
 from __future__ import annotations
 
@@ -19,24 +34,183 @@ import os
 import sys
 import time
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASHED = 0, 1, 2, 3
 
-def _x64():
+EPILOG = ("exit status: 0 done; 1 failed (e.g. trim did not converge); 2 usage error (nothing run); "
+          "3 done but a flight crashed (fly, compare). Cache: --cache-dir / --no-cache / MPNC_CACHE_DIR.")
+
+
+class UsageError(Exception):
+    """A bad argument found by the CLI's own checks (exit status 2, nothing has run)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``prog: error: message (see prog --help)``, exit 2."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Appends ``(default: X)`` to every option that has a default worth showing."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "%(default)" in h or action.default in (None, argparse.SUPPRESS) or action.required:
+            return h
+        if isinstance(action, (argparse._StoreTrueAction, argparse._HelpAction)):
+            return h
+        return f"{h} (default: %(default)s)"
+
+
+class Status:
+    """One line per set-up phase on stderr, ``[  t s] message``; keeps the timeline."""
+
+    def __init__(self, stream=None, enabled: bool = True):
+        self.t0 = time.perf_counter()
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.timeline: list[dict] = []
+
+    def __call__(self, message: str) -> None:
+        t = time.perf_counter() - self.t0
+        self.timeline.append({"t_s": round(t, 3), "phase": message})
+        if self.enabled:
+            print(f"[{t:6.1f}s] {message}", file=self.stream, flush=True)
+
+
+# --- argument checks (no JAX work) -----------------------------------------------------------
+def _names(text: str, valid, what: str) -> list[str]:
+    """Comma list -> names, each in ``valid``; no empty list, no empty item, no repeats."""
+    items = [t.strip() for t in str(text).split(",")]
+    if not any(items):
+        raise UsageError(f"{what}: empty list; choose from {', '.join(valid)}")
+    if any(not t for t in items):
+        raise UsageError(f"{what}: empty item in {text!r}; give a comma list such as {','.join(valid[:2])}")
+    bad = [t for t in items if t not in valid]
+    if bad:
+        raise UsageError(f"{what}: unknown name(s) {', '.join(bad)}; choose from {', '.join(valid)}")
+    dup = sorted({t for t in items if items.count(t) > 1})
+    if dup:
+        raise UsageError(f"{what}: repeated name(s) {', '.join(dup)}")
+    return items
+
+
+def _number(text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise UsageError(f"{what}: {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise UsageError(f"{what}: {text!r} is not a finite number")
+    return v
+
+
+def parse_speeds(text: str) -> list[float]:
+    """``LO:HI:STEP`` or a comma list of speeds (ft/s) -> sorted unique list, each in range."""
+    from mpnc_jax.scenarios import check_speed
+
+    text = str(text).strip()
+    if not text:
+        raise UsageError("--speeds: empty; give LO:HI:STEP or a comma list, e.g. 6:40:2 or 10,20")
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise UsageError(f"--speeds: {text!r}: a range is LO:HI:STEP")
+        lo, hi, st = (_number(v, "--speeds") for v in parts)
+        if st <= 0 or hi < lo:
+            raise UsageError(f"--speeds: {text!r}: LO:HI:STEP needs STEP > 0 and HI >= LO")
+        n = int(math.floor((hi - lo) / st + 1e-9)) + 1
+        if n > 1000:
+            raise UsageError(f"--speeds: {text!r} gives {n} speeds (at most 1000)")
+        speeds = [lo + i * st for i in range(n)]
+    else:
+        items = [v.strip() for v in text.split(",")]
+        if any(not v for v in items):
+            raise UsageError(f"--speeds: empty item in {text!r}")
+        speeds = [_number(v, "--speeds") for v in items]
+    for v in speeds:
+        try:
+            check_speed(v)
+        except ValueError as err:
+            raise UsageError(f"--speeds: {err}") from None
+    return sorted(set(speeds))
+
+
+def prepare_out(path: str | None) -> str | None:
+    """Create ``--out`` (parents too) and check that it takes a file; ``UsageError`` if not."""
+    if path is None:
+        return None
+    if not str(path).strip():
+        raise UsageError("--out: empty path")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"--out {path}: exists and is not a directory")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".mpnc-write-test-{os.getpid()}")
+        with open(probe, "w") as fh:
+            fh.write("ok")
+        os.remove(probe)
+    except OSError as err:
+        raise UsageError(f"--out {path}: cannot write there ({err.strerror or err})") from None
+    return path
+
+
+def _check_mpnc_options(a) -> None:
+    if not (math.isfinite(a.alpha) and 0.0 <= a.alpha <= 1.0):
+        raise UsageError(f"--alpha must lie in [0, 1], got {a.alpha}")
+    for k in ("hidden", "horizon", "update", "epochs"):
+        if getattr(a, k) < 1:
+            raise UsageError(f"--{k} must be >= 1, got {getattr(a, k)}")
+    if a.horizon < a.update:
+        raise UsageError(f"--horizon ({a.horizon}) must be >= --update ({a.update})")
+
+
+def _check_flight_speed(a) -> None:
+    from mpnc_jax.scenarios import check_speed
+
+    try:
+        check_speed(a.speed)
+    except ValueError as err:
+        raise UsageError(f"--{err}") from None
+
+
+# --- JAX set-up ------------------------------------------------------------------------------
+def default_cache_dir() -> str | None:
+    """``$MPNC_CACHE_DIR`` (``off``/``0``/``none``/empty: no cache), else the user cache dir."""
+    env = os.environ.get("MPNC_CACHE_DIR")
+    if env is not None:
+        return None if env.strip().lower() in ("", "0", "off", "none", "false") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mpnc_jax", "jax")
+
+
+def setup_jax(a, status: Status) -> None:
+    """float64, and the persistent compilation cache (every program, however small)."""
+    import jax
+
     import mpnc_jax
 
     mpnc_jax.enable_x64()
+    cache = None if a.no_cache else (a.cache_dir or default_cache_dir())
+    if cache is None:
+        status("compilation cache: off")
+        return
+    try:
+        os.makedirs(cache, exist_ok=True)
+    except OSError as err:
+        status(f"compilation cache: off ({cache} not writable: {err.strerror or err})")
+        return
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    status(f"compilation cache: {cache} (--no-cache or MPNC_CACHE_DIR=off to disable)")
 
 
-def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("MPNC options (controller mpnc)")
-    g.add_argument("--level", default="3", choices=["accurate", "1", "2", "3", "4"],
-                   help="Jacobian strategy / simplification level (default 3)")
-    g.add_argument("--hidden", type=int, default=200, help="hidden neurons (default 200)")
-    g.add_argument("--horizon", type=int, default=25, help="horizon N in samples (default 25)")
-    g.add_argument("--update", type=int, default=5, help="update interval in samples (default 5)")
-    g.add_argument("--epochs", type=int, default=10, help="training epochs per update (default 10)")
-    g.add_argument("--alpha", type=float, default=0.7, help="NN share alpha in [0, 1] (default 0.7)")
-    g.add_argument("--no-cost-to-go", action="store_true", help="drop the SDRE cost-to-go e'P(x)e")
-    g.add_argument("--seed", type=int, default=0, help="PRNG seed of the network initialization")
+def _scenario(a, status: Status):
+    from mpnc_jax.scenarios import helicopter_scenario
+
+    return helicopter_scenario(a.speed, status=status)
 
 
 def _mpnc_options(a) -> dict:
@@ -44,45 +218,41 @@ def _mpnc_options(a) -> dict:
                 alpha=a.alpha, cost_to_go=not a.no_cost_to_go, seed=a.seed)
 
 
-def cmd_trim(a) -> int:
-    _x64()
-    from mpnc_jax.systems.helicopter.params import HelicopterParams
-    from mpnc_jax.systems.helicopter.trim import trim_report
-
-    rep = trim_report(HelicopterParams(), a.speed, a.altitude)
-    if a.json:
-        print(json.dumps(rep, indent=2))
-        return 0 if rep["converged"] else 1
-    c = rep["controls_deg"]
-    f = rep["flapping_deg"]
-    print(f"Trim at {rep['speed_ftps']:.1f} ft/s, {rep['altitude_ft']:.0f} ft  "
-          f"(converged: {rep['converged']}, residual {rep['residual_norm']:.1e})")
-    print(f"  controls [deg]  theta0(0.75R) {c['theta0']:7.3f}  theta1c {c['theta1c']:7.3f}  "
-          f"theta1s {c['theta1s']:7.3f}  thetaT {c['thetaT']:7.3f}")
-    print(f"  attitude [deg]  theta {rep['theta_deg']:7.3f} (nose up +)  phi {rep['phi_deg']:7.3f} (right wing down +)")
-    print(f"  flapping [deg]  beta0 {f['beta0']:7.3f}  beta1c {f['beta1c']:7.3f}  beta1s {f['beta1s']:7.3f}")
-    print(f"  inflow          lambda0 {rep['lambda0']:.5f}  (momentum sqrt(CT/2) {rep['lambda0_momentum']:.5f})  "
-          f"lambda1c {rep['lambda1c']:.5f}  lambda1s {rep['lambda1s']:.5f}")
-    print(f"  power           {rep['power_hp']:.0f} hp (main {rep['power_main_hp']:.0f}, tail {rep['power_tail_hp']:.0f})  "
-          f"thrust main {rep['thrust_main_lb']:.0f} lb, tail {rep['thrust_tail_lb']:.0f} lb")
-    return 0 if rep["converged"] else 1
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=2)
+    os.replace(tmp, path)
 
 
-def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
+def _plot_safely(status: Status, what: str, fn, *args, **kwargs) -> bool:
+    """Run one plotting call; a failure is reported and loses nothing else."""
+    try:
+        fn(*args, **kwargs)
+        return True
+    except Exception as err:  # noqa: BLE001 - a plot must never cost the computed results
+        print(f"mpnc: warning: could not write {what}: {type(err).__name__}: {err}", file=sys.stderr)
+        status(f"plot {what} failed")
+        return False
+
+
+# --- flights ---------------------------------------------------------------------------------
+def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
+    import jax
     import numpy as np
 
-    from mpnc_jax.flight import fly, flight_metrics
+    from mpnc_jax.flight import flight_metrics, fly
     from mpnc_jax.scenarios import flight_spec, make_controller
 
     ctrl = make_controller(name, sc, **(mpnc_opts if name == "mpnc" else {}))
     spec = flight_spec(sc, ctrl)
     chunked = name == "mpnc"
-    t0 = time.perf_counter()
-    import jax
-
     key = jax.random.PRNGKey(int(mpnc_opts.get("seed", 0)))
-    res = fly(spec, sc.s0, key, progress=(f"{name}" if (chunked and progress) else False), jit_whole=not chunked)
+    t0 = time.perf_counter()
+    res = fly(spec, sc.s0, key, progress=(name if (chunked and progress) else False), jit_whole=not chunked,
+              status=lambda msg: status(f"{name}: {msg}"))
     wall = time.perf_counter() - t0
+    status(f"{name}: flown in {res.wall_seconds:.2f} s (compile {res.compile_seconds:.1f} s)")
     m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits, pos_index=(9, 10, 11))
     m.update({"controller": name, "speed_ftps": float(sc.task.path.speed),
               "wall_seconds": wall, "run_seconds": res.wall_seconds, "compile_seconds": res.compile_seconds,
@@ -98,7 +268,7 @@ def _fly_one(name, sc, out_dir, mpnc_opts, progress=True, quiet=False):
             m["training_cost_per_update"] = {"first_epoch": np.asarray(pi["train_cost_first"]).tolist(),
                                              "last_epoch": np.asarray(pi["train_cost_last"]).tolist()}
     if out_dir:
-        _save(out_dir, name, sc, res, m)
+        _save(out_dir, name, sc, res, m, status)
     return res, m
 
 
@@ -111,32 +281,33 @@ def _target_positions(sc, t):
     return np.asarray(jax.vmap(lambda tt: sc.task.path.target(tt)[0])(jnp.asarray(t)))
 
 
-def _save(out_dir, name, sc, res, m):
+def _save(out_dir, name, sc, res, m, status: Status):
+    """Result JSON and trajectory first (they exist once written), then the plots."""
     import numpy as np
 
-    from mpnc_jax import plots
-
-    os.makedirs(out_dir, exist_ok=True)
     r = res.records
     t = np.asarray(r.k) * sc.plant.dt
     tgt = _target_positions(sc, t)
+    _write_json(os.path.join(out_dir, f"result_{name}.json"), m)
     np.savez_compressed(os.path.join(out_dir, f"trajectory_{name}.npz"), t=t, s=np.asarray(r.s), x=np.asarray(r.x),
                         x_des=np.asarray(r.x_des), e=np.asarray(r.e), u=np.asarray(r.u), c=np.asarray(r.c),
                         cost=np.asarray(r.cost), scored=np.asarray(r.scored), target_pos=tgt)
+    status(f"{name}: wrote result_{name}.json and trajectory_{name}.npz")
+    from mpnc_jax import plots
+
     sc_ = np.asarray(r.scored)
     pos = np.asarray(r.x)[:, 9:12][sc_]
-    plots.plot_path_3d({name: pos}, tgt, os.path.join(out_dir, f"path3d_{name}.png"),
-                       title=f"{name} at {float(sc.task.path.speed):.0f} ft/s",
-                       waypoints=np.asarray(sc.task.path.waypoints))
-    plots.plot_controls(t[sc_], {name: np.asarray(r.c)[sc_]}, np.rad2deg(np.asarray(sc.plant.u_limits)),
-                        os.path.join(out_dir, f"controls_{name}.png"), title=f"Commanded controls, {name}")
-    with open(os.path.join(out_dir, f"result_{name}.json"), "w") as fh:
-        json.dump(m, fh, indent=2)
+    _plot_safely(status, f"path3d_{name}.png", plots.plot_path_3d, {name: pos}, tgt,
+                 os.path.join(out_dir, f"path3d_{name}.png"),
+                 title=f"{name} at {float(sc.task.path.speed):.0f} ft/s", waypoints=np.asarray(sc.task.path.waypoints))
+    _plot_safely(status, f"controls_{name}.png", plots.plot_controls, t[sc_], {name: np.asarray(r.c)[sc_]},
+                 np.rad2deg(np.asarray(sc.plant.u_limits)), os.path.join(out_dir, f"controls_{name}.png"),
+                 title=f"Commanded controls, {name}")
 
 
 def _summary_table(rows: list[dict]) -> str:
     cols = [("controller", "controller", "{}"), ("cost", "cost", "{:.1f}"), ("crashed", "crashed", "{}"),
-            ("crash_time_s", "crash t [s]", "{}"), ("rms_position_error_ft", "rms pos err [ft]", "{:.2f}"),
+            ("crash_time_s", "crash t [s]", "{:.2f}"), ("rms_position_error_ft", "rms pos err [ft]", "{:.2f}"),
             ("max_position_error_ft", "max pos err [ft]", "{:.2f}"), ("control_effort", "effort [rad^2 s]", "{:.4f}"),
             ("run_seconds", "run [s]", "{:.2f}"), ("compile_seconds", "compile [s]", "{:.1f}")]
     head = "| " + " | ".join(c[1] for c in cols) + " |"
@@ -151,37 +322,48 @@ def _summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def cmd_fly(a) -> int:
-    _x64()
-    from mpnc_jax.scenarios import helicopter_scenario
+def _crash_lines(rows: list[dict]) -> list[str]:
+    return [f"{m['controller']}: CRASHED at t = {m['crash_time_s']:.2f} s: {m['crash_reason']}"
+            for m in rows if m["crashed"]]
 
-    sc = helicopter_scenario(a.speed)
-    _, m = _fly_one(a.controller, sc, a.out, _mpnc_options(a))
+
+def _write_timeline(out, status: Status, argv) -> None:
+    if out:
+        _write_json(os.path.join(out, "timings.json"),
+                    {"argv": list(argv), "phases": status.timeline,
+                     "total_s": round(time.perf_counter() - status.t0, 3)})
+
+
+def cmd_fly(a, status: Status) -> int:
+    out = prepare_out(a.out)
+    setup_jax(a, status)
+    sc = _scenario(a, status)
+    _, m = _fly_one(a.controller, sc, out, _mpnc_options(a), status)
     print(_summary_table([m]))
-    if m["crashed"]:
-        print(f"\n{a.controller}: flight ended at t = {m['crash_time_s']:.2f} s: {m['crash_reason']}")
-    if a.out:
-        with open(os.path.join(a.out, "result.json"), "w") as fh:
-            json.dump(m, fh, indent=2)
-        print(f"\nwrote {a.out}/result.json, trajectory_{a.controller}.npz, path3d_{a.controller}.png, "
-              f"controls_{a.controller}.png")
-    return 0
+    crashes = _crash_lines([m])
+    for line in crashes:
+        print(f"\n{line}")
+    if out:
+        _write_json(os.path.join(out, "result.json"), m)
+        _write_timeline(out, status, a.argv)
+        print(f"\nwrote {out}/result.json, result_{a.controller}.json, trajectory_{a.controller}.npz, "
+              f"path3d_{a.controller}.png, controls_{a.controller}.png")
+    return EXIT_CRASHED if crashes else EXIT_OK
 
 
-def cmd_compare(a) -> int:
-    _x64()
+def cmd_compare(a, status: Status) -> int:
+    out = prepare_out(a.out)
+    setup_jax(a, status)
     import numpy as np
 
-    from mpnc_jax import plots
-    from mpnc_jax.scenarios import helicopter_scenario
-
-    names = [n.strip() for n in a.controllers.split(",") if n.strip()]
-    sc = helicopter_scenario(a.speed)
+    sc = _scenario(a, status)
     rows, results = [], {}
-    for n in names:
-        res, m = _fly_one(n, sc, a.out, _mpnc_options(a))
+    for n in a.controllers:
+        res, m = _fly_one(n, sc, out, _mpnc_options(a), status)
         rows.append(m)
         results[n] = res
+        if out:   # the side-by-side file grows with every finished flight
+            _write_json(os.path.join(out, "compare.json"), rows)
         print(f"  {n}: cost {m['cost']:.1f}, crashed {m['crashed']}, rms position error "
               f"{m['rms_position_error_ft']:.2f} ft, {m['wall_seconds']:.1f} s", file=sys.stderr)
     print(f"Paper test trajectory at {a.speed:g} ft/s, {sc.n_steps} samples of {sc.plant.dt} s\n")
@@ -192,155 +374,263 @@ def cmd_compare(a) -> int:
             print(f"\n{m['controller']}: update latency median {L['median'] * 1e3:.0f} ms, p95 {L['p95'] * 1e3:.0f} ms "
                   f"(interval {m['mpnc']['update'] * sc.plant.dt * 1e3:.0f} ms); real-time factor "
                   f"{m['real_time_factor']:.2f}")
-    if a.out:
+    crashes = _crash_lines(rows)
+    for line in crashes:
+        print(f"\n{line}")
+    if out:
+        from mpnc_jax import plots
+
         t = np.arange(sc.n_steps) * sc.plant.dt
         tgt = _target_positions(sc, t)
-        paths = {n: np.asarray(r.records.x)[np.asarray(r.records.scored), 9:12] for n, r in results.items()}
-        plots.plot_path_3d(paths, tgt, os.path.join(a.out, "path3d_compare.png"),
-                           waypoints=np.asarray(sc.task.path.waypoints))
-        plots.plot_controls(t, {n: np.asarray(r.records.c)[np.asarray(r.records.scored)] for n, r in results.items()},
-                            np.rad2deg(np.asarray(sc.plant.u_limits)), os.path.join(a.out, "controls_compare.png"))
-        pe = {n: np.linalg.norm(np.asarray(r.records.e)[np.asarray(r.records.scored), 9:12], axis=1)
-              for n, r in results.items()}
-        plots.plot_errors(t, pe, os.path.join(a.out, "errors_compare.png"))
-        with open(os.path.join(a.out, "compare.json"), "w") as fh:
-            json.dump(rows, fh, indent=2)
-        print(f"\nwrote {a.out}/compare.json and plots")
-    return 0
+        scored = {n: np.asarray(r.records.scored) for n, r in results.items()}
+        paths = {n: np.asarray(r.records.x)[scored[n], 9:12] for n, r in results.items()}
+        _plot_safely(status, "path3d_compare.png", plots.plot_path_3d, paths, tgt,
+                     os.path.join(out, "path3d_compare.png"), waypoints=np.asarray(sc.task.path.waypoints))
+        _plot_safely(status, "controls_compare.png", plots.plot_controls, t,
+                     {n: np.asarray(r.records.c)[scored[n]] for n, r in results.items()},
+                     np.rad2deg(np.asarray(sc.plant.u_limits)), os.path.join(out, "controls_compare.png"))
+        pe = {n: np.linalg.norm(np.asarray(r.records.e)[scored[n], 9:12], axis=1) for n, r in results.items()}
+        _plot_safely(status, "errors_compare.png", plots.plot_errors, t, pe, os.path.join(out, "errors_compare.png"))
+        _write_timeline(out, status, a.argv)
+        print(f"\nwrote {out}/compare.json, result_*.json, trajectory_*.npz and plots")
+    return EXIT_CRASHED if crashes else EXIT_OK
 
 
-def _parse_speeds(s: str) -> list[float]:
-    if ":" in s:
-        lo, hi, st = (float(v) for v in s.split(":"))
-        if st <= 0 or hi < lo:
-            raise SystemExit("--speeds LO:HI:STEP needs STEP > 0 and HI >= LO")
-        n = int(math.floor((hi - lo) / st + 1e-9)) + 1
-        return [lo + i * st for i in range(n)]
-    return [float(v) for v in s.split(",")]
+def cmd_trim(a, status: Status) -> int:
+    setup_jax(a, status)
+    from mpnc_jax.systems.helicopter.params import HelicopterParams
+    from mpnc_jax.systems.helicopter.trim import trim_report
+
+    rep = trim_report(HelicopterParams(), a.speed, a.altitude, status=status)
+    code = EXIT_OK if rep["converged"] else EXIT_FAILED
+    if a.json:
+        print(json.dumps(rep, indent=2))
+        return code
+    c = rep["controls_deg"]
+    f = rep["flapping_deg"]
+    print(f"Trim at {rep['speed_ftps']:.1f} ft/s, {rep['altitude_ft']:.0f} ft  "
+          f"(converged: {rep['converged']}, residual {rep['residual_norm']:.1e})")
+    print(f"  controls [deg]  theta0(0.75R) {c['theta0']:7.3f}  theta1c {c['theta1c']:7.3f}  "
+          f"theta1s {c['theta1s']:7.3f}  thetaT {c['thetaT']:7.3f}")
+    print(f"  attitude [deg]  theta {rep['theta_deg']:7.3f} (nose up +)  phi {rep['phi_deg']:7.3f} (right wing down +)")
+    print(f"  flapping [deg]  beta0 {f['beta0']:7.3f}  beta1c {f['beta1c']:7.3f}  beta1s {f['beta1s']:7.3f}")
+    print(f"  inflow          lambda0 {rep['lambda0']:.5f}  (momentum sqrt(CT/2) {rep['lambda0_momentum']:.5f})  "
+          f"lambda1c {rep['lambda1c']:.5f}  lambda1s {rep['lambda1s']:.5f}")
+    print(f"  power           {rep['power_hp']:.0f} hp (main {rep['power_main_hp']:.0f}, tail {rep['power_tail_hp']:.0f})  "
+          f"thrust main {rep['thrust_main_lb']:.0f} lb, tail {rep['thrust_tail_lb']:.0f} lb")
+    if not rep["converged"]:
+        print(f"mpnc trim: error: trim did not converge (residual {rep['residual_norm']:.1e})", file=sys.stderr)
+    return code
 
 
-def cmd_sweep(a) -> int:
-    _x64()
+def cmd_sweep(a, status: Status) -> int:
+    out = prepare_out(a.out)
+    setup_jax(a, status)
     from mpnc_jax.sweep import speed_sweep
 
-    names = [n.strip() for n in a.controllers.split(",") if n.strip()]
-    speeds = _parse_speeds(a.speeds)
-    table, first_fail = speed_sweep(names, speeds, out=a.out, progress=True)
+    table, first_fail = speed_sweep(a.controllers, a.speeds, out=out, progress=True, status=status)
     print(table)
-    for n in names:
+    for n in a.controllers:
         ff = first_fail[n]
         print(f"{n}: first failure at {ff['speed_ftps']} ft/s ({ff['reason']})" if ff else
-              f"{n}: no failure up to {max(speeds):g} ft/s")
-    return 0
+              f"{n}: no failure up to {max(a.speeds):g} ft/s")
+    if out:
+        _write_timeline(out, status, a.argv)
+        print(f"\nwrote {out}/sweep.json")
+    return EXIT_OK
 
 
-# --- montecarlo (mpnc_jax.montecarlo) ---------------------------------------------------------
-def _add_montecarlo_parser(sub) -> None:
-    m = sub.add_parser("montecarlo", help="Monte-Carlo flights in wind with plant-parameter uncertainty")
-    # choices = mpnc_jax.montecarlo.MC_CONTROLLERS (not imported here: keeps `mpnc trim` light)
-    m.add_argument("--controller", required=True, choices=["lq", "lq-heading", "sdre", "mpnc-frozen", "mpnc"])
-    m.add_argument("--n", type=int, required=True, help="flights per wind level (> 0)")
-    m.add_argument("--wind", default="none", help="none, light, moderate, severe, or a comma list of levels")
-    m.add_argument("--uncertainty", type=float, default=0.0, help="parameter-uncertainty scale (default 0)")
-    m.add_argument("--chunk", type=int, default=None, help="flights per compiled call (default: all N)")
-    m.add_argument("--steps", type=int, default=None, help="samples per flight (default: the whole test path)")
-    m.add_argument("--speed", type=float, default=20.0, help="target speed, ft/s (default 20)")
-    m.add_argument("--out", required=True, help="directory for montecarlo.json/.csv and plots")
-    _add_mpnc_options(m)
-    m.set_defaults(fn=cmd_montecarlo)
-
-
-def cmd_montecarlo(a) -> int:
-    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
-
-    levels = [w.strip() for w in a.wind.split(",") if w.strip()]
-    bad = [w for w in levels if w not in WIND_LEVELS]
-    if not levels or bad:
-        raise SystemExit(f"mpnc montecarlo: unknown wind level(s) {bad or a.wind!r}; choose from {', '.join(WIND_LEVELS)}")
-    if a.n <= 0:
-        raise SystemExit(f"mpnc montecarlo: --n must be positive, got {a.n}")
-    if a.chunk is not None and not (1 <= a.chunk <= a.n):
-        raise SystemExit(f"mpnc montecarlo: --chunk must lie in [1, N={a.n}], got {a.chunk}")
-    if not math.isfinite(a.uncertainty) or a.uncertainty < 0:
-        raise SystemExit(f"mpnc montecarlo: --uncertainty must be finite and >= 0, got {a.uncertainty}")
-    if a.steps is not None and a.steps < 1:
-        raise SystemExit("mpnc montecarlo: --steps must be >= 1")
-    if a.speed <= 0:
-        raise SystemExit("mpnc montecarlo: --speed must be positive")
-    _x64()
+def cmd_montecarlo(a, status: Status) -> int:
+    out = prepare_out(a.out)
+    if a.wind == ["none"] and a.uncertainty == 0.0:
+        print(f"mpnc montecarlo: note: no wind and no uncertainty: all {a.n} flights are identical "
+              "(give --wind and/or --uncertainty for a spread)", file=sys.stderr)
+    setup_jax(a, status)
     from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc, write_outputs
-    from mpnc_jax.scenarios import helicopter_scenario
 
-    sc = helicopter_scenario(a.speed)
+    sc = _scenario(a, status)
     opts = {k: v for k, v in _mpnc_options(a).items() if k != "seed"}
     frozen = None
     if a.controller == "mpnc-frozen":
+        status("training the frozen MPNC network on the nominal flight")
         frozen = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, True, **opts)
-    results = {}
-    for w in levels:
-        try:
-            res = run_montecarlo(a.controller, a.n, w, a.uncertainty, a.seed, a.chunk, scenario=sc, n_steps=a.steps,
-                                 mpnc_options=opts, frozen=frozen, progress=True)
-        except ValueError as err:
-            raise SystemExit(f"mpnc montecarlo: {err}") from None
+    meta = {"controller": a.controller, "n": a.n, "wind": a.wind, "uncertainty": a.uncertainty, "seed": a.seed,
+            "chunk": a.chunk, "steps": a.steps or sc.n_steps, "speed_ftps": a.speed,
+            "mpnc": opts if a.controller.startswith("mpnc") else None}
+    results, files = {}, []
+    for w in a.wind:
+        status(f"flying {a.n} flights, wind {w}, uncertainty {a.uncertainty:g}")
+        res = run_montecarlo(a.controller, a.n, w, a.uncertainty, a.seed, a.chunk, scenario=sc, n_steps=a.steps,
+                             mpnc_options=opts, frozen=frozen, progress=True)
         results[w] = res
         s = res.summary
         print(f"{a.controller} wind={w} uncertainty={a.uncertainty:g}: n={s['n']} crash rate "
               f"{100 * s['crash_rate']:.1f}% {s['crash_reasons'] or ''}; cost median {s['cost_all']['p50']:.1f} "
               f"(p5 {s['cost_all']['p5']:.1f}, p95 {s['cost_all']['p95']:.1f}); {res.wall_seconds:.1f} s")
-    meta = {"controller": a.controller, "n": a.n, "wind": levels, "uncertainty": a.uncertainty, "seed": a.seed,
-            "chunk": a.chunk, "steps": a.steps or sc.n_steps, "speed_ftps": a.speed,
-            "mpnc": opts if a.controller.startswith("mpnc") else None}
-    files = write_outputs(a.out, results, meta, waypoints=sc.task.path.waypoints)
+        # every finished wind level is on disk before the next one starts
+        files = write_outputs(out, results, meta, waypoints=sc.task.path.waypoints)
+    _write_timeline(out, status, a.argv)
     print("wrote " + ", ".join(files))
-    return 0
+    return EXIT_OK
+
+
+# --- parser ----------------------------------------------------------------------------------
+def _common(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("set-up")
+    g.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="JAX persistent compilation cache directory (default: $MPNC_CACHE_DIR, "
+                        "else ~/.cache/mpnc_jax/jax)")
+    g.add_argument("--no-cache", action="store_true", help="run without the persistent compilation cache")
+    g.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+
+
+def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
+    from mpnc_jax.mpnc.jacobians import LEVELS
+
+    g = p.add_argument_group("MPNC options (controller mpnc)")
+    g.add_argument("--level", default="3", choices=list(LEVELS), help="Jacobian strategy / simplification level")
+    g.add_argument("--hidden", type=int, default=200, help="hidden neurons")
+    g.add_argument("--horizon", type=int, default=25, help="horizon N in samples")
+    g.add_argument("--update", type=int, default=5, help="update interval in samples")
+    g.add_argument("--epochs", type=int, default=10, help="training epochs per update")
+    g.add_argument("--alpha", type=float, default=0.7, help="NN share alpha in [0, 1]")
+    g.add_argument("--no-cost-to-go", action="store_true", help="drop the SDRE cost-to-go e'P(x)e")
+    g.add_argument("--seed", type=int, default=0, help="PRNG seed of the network initialization")
+
+
+def _out_arg(p, what: str, required: bool = False) -> None:
+    p.add_argument("--out", default=None, required=required, metavar="DIR",
+                   help=f"directory for {what}; created at start (default: write nothing)" if not required
+                   else f"directory for {what}; created at start")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mpnc_jax.montecarlo import MC_CONTROLLERS
+    from mpnc_jax.scenarios import CONTROLLERS
+    from mpnc_jax.sweep import SWEEP_CONTROLLERS
+    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
+
+    kw = dict(formatter_class=_Formatter, epilog=EPILOG)
+    p = _Parser(prog="mpnc", description=__doc__.split("\n\n")[0], **kw)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser, metavar="COMMAND")
+
+    t = sub.add_parser("trim", help="trim the helicopter and print controls, attitude, flapping, inflow, power",
+                       description="Newton trim of the helicopter truth model in level flight.", **kw)
+    t.add_argument("--speed", type=float, default=0.0, help="level forward speed in [0, 250] ft/s (0: hover)")
+    t.add_argument("--altitude", type=float, default=100.0, help="altitude in [0, 20000] ft")
+    t.add_argument("--json", action="store_true", help="print the report as JSON")
+    _common(t)
+    t.set_defaults(fn=cmd_trim)
+
+    f = sub.add_parser("fly", help="fly the paper's test trajectory with one controller",
+                       description="Fly the paper's test path with one controller; print its metrics.", **kw)
+    f.add_argument("--controller", required=True, choices=list(CONTROLLERS),
+                   help="controller: constant-gain LQ, heading-scheduled LQ, SDRE or MPNC (required)")
+    f.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    _out_arg(f, "result.json, trajectory .npz and PNG plots")
+    _add_mpnc_options(f)
+    _common(f)
+    f.set_defaults(fn=cmd_fly)
+
+    c = sub.add_parser("compare", help="fly several controllers on the test trajectory, side by side",
+                       description="Fly several controllers on the paper's test path and tabulate them.", **kw)
+    c.add_argument("--controllers", default="sdre,mpnc",
+                   help=f"comma list of controllers from {','.join(CONTROLLERS)}")
+    c.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    _out_arg(c, "compare.json, per-flight results, trajectories and plots")
+    _add_mpnc_options(c)
+    _common(c)
+    c.set_defaults(fn=cmd_compare)
+
+    s = sub.add_parser("sweep", help="find the target speed at which each controller first fails",
+                       description="Fly each controller at many target speeds (one vmapped batch) and report "
+                                   "the first failing speed.", **kw)
+    s.add_argument("--controllers", default="lq,lq-heading,sdre",
+                   help=f"comma list of controllers from {','.join(SWEEP_CONTROLLERS)}")
+    s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, ft/s")
+    _out_arg(s, "sweep.json")
+    _common(s)
+    s.set_defaults(fn=cmd_sweep)
+
+    m = sub.add_parser("montecarlo", help="Monte-Carlo flights in wind with plant-parameter uncertainty",
+                       description="Vmapped Monte-Carlo flights of one controller in Dryden turbulence with "
+                                   "plant-parameter uncertainty.", **kw)
+    m.add_argument("--controller", required=True, choices=list(MC_CONTROLLERS),
+                   help="controller (mpnc-frozen: trained once on the nominal flight, then fixed; "
+                        "mpnc: retrains online) (required)")
+    m.add_argument("--n", type=int, required=True, help="flights per wind level, > 0 (required)")
+    m.add_argument("--wind", default="none", help=f"turbulence level, or a comma list, from {','.join(WIND_LEVELS)}")
+    m.add_argument("--uncertainty", type=float, default=0.0, help="parameter-uncertainty scale, >= 0")
+    m.add_argument("--chunk", type=int, default=None, help="flights per compiled call (default: all N)")
+    m.add_argument("--steps", type=int, default=None, help="samples per flight (default: the whole test path)")
+    m.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    _out_arg(m, "montecarlo.json/.csv and plots", required=True)
+    _add_mpnc_options(m)
+    _common(m)
+    m.set_defaults(fn=cmd_montecarlo)
+    return p
+
+
+def _validate(a) -> None:
+    """All argument checks; raises UsageError. Runs before any JAX work."""
+    from mpnc_jax.scenarios import CONTROLLERS
+    from mpnc_jax.sweep import SWEEP_CONTROLLERS
+    from mpnc_jax.systems.helicopter.trim import check_trim_point
+    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
+
+    if a.cmd == "trim":
+        try:
+            check_trim_point(a.speed, a.altitude)
+        except ValueError as err:
+            raise UsageError(str(err).replace("trim speed", "--speed").replace("trim altitude", "--altitude")) from None
+        return
+    if hasattr(a, "alpha"):
+        _check_mpnc_options(a)
+    if a.cmd in ("fly", "compare", "montecarlo"):
+        _check_flight_speed(a)
+    if a.cmd == "compare":
+        a.controllers = _names(a.controllers, list(CONTROLLERS), "--controllers")
+    if a.cmd == "sweep":
+        a.controllers = _names(a.controllers, list(SWEEP_CONTROLLERS), "--controllers")
+        a.speeds = parse_speeds(a.speeds)
+    if a.cmd == "montecarlo":
+        a.wind = _names(a.wind, list(WIND_LEVELS), "--wind")
+        if a.n <= 0:
+            raise UsageError(f"--n must be positive, got {a.n}")
+        if a.chunk is not None and not (1 <= a.chunk <= a.n):
+            raise UsageError(f"--chunk must lie in [1, N={a.n}], got {a.chunk}")
+        if not math.isfinite(a.uncertainty) or a.uncertainty < 0:
+            raise UsageError(f"--uncertainty must be finite and >= 0, got {a.uncertainty}")
+        if a.steps is not None and a.steps < 1:
+            raise UsageError(f"--steps must be >= 1, got {a.steps}")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="mpnc", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
-
-    t = sub.add_parser("trim", help="trim the helicopter and print controls, attitude, flapping, inflow, power")
-    t.add_argument("--speed", type=float, default=0.0, help="level forward speed, ft/s (default 0: hover)")
-    t.add_argument("--altitude", type=float, default=100.0, help="altitude, ft (default 100)")
-    t.add_argument("--json", action="store_true", help="print the report as JSON")
-    t.set_defaults(fn=cmd_trim)
-
-    f = sub.add_parser("fly", help="fly the paper's test trajectory with one controller")
-    f.add_argument("--controller", required=True, choices=["lq", "lq-heading", "sdre", "mpnc"])
-    f.add_argument("--speed", type=float, default=20.0, help="target speed, ft/s (default 20)")
-    f.add_argument("--out", default=None, help="directory for result.json, trajectory .npz and PNG plots")
-    _add_mpnc_options(f)
-    f.set_defaults(fn=cmd_fly)
-
-    c = sub.add_parser("compare", help="fly several controllers on the test trajectory, side by side")
-    c.add_argument("--controllers", default="sdre,mpnc", help="comma-separated (default sdre,mpnc)")
-    c.add_argument("--speed", type=float, default=20.0)
-    c.add_argument("--out", default=None)
-    _add_mpnc_options(c)
-    c.set_defaults(fn=cmd_compare)
-
-    s = sub.add_parser("sweep", help="find the target speed at which each controller first fails")
-    s.add_argument("--controllers", default="lq,lq-heading,sdre")
-    s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, ft/s (default 6:40:2)")
-    s.add_argument("--out", default=None)
-    s.set_defaults(fn=cmd_sweep)
-
-    _add_montecarlo_parser(sub)
-
-    a = p.parse_args(argv)
-    if getattr(a, "alpha", None) is not None and not (0.0 <= a.alpha <= 1.0):
-        p.error("--alpha must lie in [0, 1]")
-    if getattr(a, "speed", None) is not None and not (math.isfinite(a.speed) and a.speed >= 0):
-        p.error("--speed must be a finite, non-negative number")
-    if a.cmd in ("fly", "compare") and a.speed <= 0:
-        p.error("--speed must be positive for a flight")
-    for k in ("hidden", "horizon", "update", "epochs"):
-        if getattr(a, k, 1) is not None and getattr(a, k, 1) < 1:
-            p.error(f"--{k} must be >= 1")
-    if getattr(a, "horizon", None) is not None and a.horizon < a.update:
-        p.error("--horizon must be >= --update")
-    return a.fn(a)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # "--speeds -5,10": argparse would read -5,10 as an option; bind it to --speeds so
+    # that the range check can answer
+    for i, tok in enumerate(argv[:-1]):
+        if tok == "--speeds" and argv[i + 1].startswith("-"):
+            argv[i:i + 2] = [f"--speeds={argv[i + 1]}"]
+            break
+    status = Status()
+    p = build_parser()
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as ex:   # argparse: --help (0) or a usage error (2), already printed
+        return int(ex.code or 0)
+    a.argv = argv
+    status.enabled = not a.quiet
+    sub = f"mpnc {a.cmd}"
+    try:
+        _validate(a)
+        return a.fn(a, status)
+    except UsageError as err:
+        print(f"{sub}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{sub}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,44 +1,153 @@
-"""XLA compiler options for mpnc_jax's own compiled programs, and :func:`jit`.
+"""Per-program XLA options for mpnc_jax's top-level drivers, ahead-of-time compiles.
 
 mpnc_jax's programs are long chains of small kernels (the rotor's blade grid,
-12 x 12 Riccati doublings, RK4 stages). On XLA:CPU (jax 0.10.2) the MLIR-based
+12 x 12 Riccati doublings, RK4 stages). On XLA:CPU of jaxlib 0.10 the MLIR-based
 "fusion emitters" cost far more compile time and compiler memory than the
-classic emitters here and buy no run time. Measured on the 2-core development VM
+classic emitters and buy no run time. Measured on the 2-core development VM
 (``benchmarks/RESULTS.md``, "Compile time"), with ``xla_cpu_use_fusion_emitters``
-off: the accurate-level MPNC update compiled in 18.4 s instead of 23.4 s (run
-0.258 s vs 0.270 s), its flight-step program in 4.2 s instead of 6.7 s, the
-process peaked at 1.1 GiB instead of 1.9 GiB; one SDRE flight compiled in 3.6 s
-instead of 5.9 s (run 131 vs 136 ms); one 12 x 12 DARE 1.2 s instead of 1.6 s.
+off: the accurate-level MPNC update compiled in 18.4 s instead of 23.4 s, one
+SDRE flight in 3.6 s instead of 5.9 s, the process peaked at 1.1 GiB instead of
+1.9 GiB. Newer XLA builds (jaxlib 0.12) removed that option and reject it.
 
-:func:`jit` is ``jax.jit`` with these options attached to that one program:
-nothing global changes (no ``XLA_FLAGS``, no ``jax.config``), and a user's own
-``jax.jit`` around mpnc_jax functions compiles with JAX's defaults. JAX accepts
-``compiler_options`` only on a top-level ``jit`` (a nested one raises), so only
-the drivers that are never traced inside another program use it: the flight
-programs (:mod:`mpnc_jax.flight`), the speed sweep and the sharded Monte-Carlo
-batch. Library functions (solvers, trim, the MPNC update) keep plain
-``jax.jit``. The options are DebugOptions fields that other backends ignore.
+So options are *requested*, not imposed: :func:`accepted_options` probes the
+running XLA once per (backend, option, value) by compiling a one-operation
+program with that option alone, and :func:`jit` attaches only the accepted ones.
+A rejected option is dropped (logged at INFO on the ``mpnc_jax`` logger); it
+never stops a flight. Nothing global changes (no ``XLA_FLAGS``, no
+``jax.config``): a user's own ``jax.jit`` around mpnc_jax functions compiles
+with JAX's defaults. JAX accepts ``compiler_options`` only on a top-level jit
+(a nested one raises), so only the drivers that are never traced inside another
+program use :func:`jit`: the flight programs (:mod:`mpnc_jax.flight`), the speed
+sweep and the sharded Monte-Carlo batch. Library functions keep plain ``jax.jit``.
+
+:func:`aot` compiles a jitted function ahead of time for given arguments
+(``lower(...).compile()``), times the compile on its own and keeps the
+executable per (function, argument structure, shapes), so that a driver runs
+each compiled program exactly once per call and never compiles it twice in a
+process.
 """
 from __future__ import annotations
 
 import functools
-from typing import Any
+import logging
+import threading
+import time
+from types import MappingProxyType
+from typing import Any, Callable, Mapping
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["COMPILER_OPTIONS", "jit"]
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "jit"]
 
-#: Per-program XLA options used by :func:`jit` (edit before first use to experiment).
-COMPILER_OPTIONS: dict[str, Any] = {"xla_cpu_use_fusion_emitters": False}
+_log = logging.getLogger("mpnc_jax")
+
+#: Options :func:`jit` requests by default (read-only; pass ``compiler_options=`` to change).
+DEFAULT_COMPILER_OPTIONS: Mapping[str, Any] = MappingProxyType({"xla_cpu_use_fusion_emitters": False})
 
 
-def jit(fun=None, **kwargs):
-    """``jax.jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs)``; usable as a decorator.
+@functools.lru_cache(maxsize=None)
+def _accepts(backend: str, name: str, value: Any) -> bool:
+    probe = jax.jit(lambda x: x + 1).lower(np.float32(0))
+    try:
+        probe.compile(compiler_options={name: value})
+    except Exception as err:  # XLA raises JaxRuntimeError / XlaRuntimeError / ValueError by version
+        _log.info("mpnc_jax: XLA on %s rejects compiler option %s=%r (%s); compiling without it",
+                  backend, name, value, str(err).splitlines()[0][:200])
+        return False
+    return True
 
-    ``@jit`` or ``@jit(static_argnames=...)``. An explicit ``compiler_options``
-    in ``kwargs`` is merged over the defaults.
+
+def accepted_options(options: Mapping[str, Any] | None = None, backend: str | None = None) -> dict[str, Any]:
+    """The subset of ``options`` (default :data:`DEFAULT_COMPILER_OPTIONS`) the running XLA accepts.
+
+    Detected, not guessed from versions: each option is tried alone on a tiny
+    program for ``backend`` (default: JAX's default backend); results are cached
+    per process. Calling this initializes JAX's backends.
+    """
+    options = DEFAULT_COMPILER_OPTIONS if options is None else options
+    backend = jax.default_backend() if backend is None else backend
+    return {k: v for k, v in options.items() if _accepts(backend, k, v)}
+
+
+class _Jit:
+    """``jax.jit`` built on first use with the accepted compiler options (see module docs).
+
+    Building lazily keeps module import free of backend initialization (so
+    ``jax_num_cpu_devices`` can still be set after importing mpnc_jax).
+    """
+
+    def __init__(self, fun: Callable, options: Mapping[str, Any], kwargs: dict):
+        self._fun, self._options, self._kwargs = fun, dict(options), kwargs
+        self._jitted = None
+        self._lock = threading.Lock()
+        functools.update_wrapper(self, fun)
+
+    @property
+    def jitted(self):
+        if self._jitted is None:
+            with self._lock:
+                if self._jitted is None:
+                    self._jitted = jax.jit(self._fun, compiler_options=accepted_options(self._options),
+                                           **self._kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self.jitted(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self.jitted.lower(*args, **kwargs)
+
+    def trace(self, *args, **kwargs):
+        return self.jitted.trace(*args, **kwargs)
+
+    def eval_shape(self, *args, **kwargs):
+        return self.jitted.eval_shape(*args, **kwargs)
+
+
+def jit(fun=None, *, compiler_options: Mapping[str, Any] | None = None, **kwargs):
+    """``jax.jit(fun, **kwargs)`` with the accepted subset of ``compiler_options``.
+
+    ``compiler_options`` defaults to :data:`DEFAULT_COMPILER_OPTIONS`; options the
+    running XLA rejects are dropped (:func:`accepted_options`). Usable as
+    ``@jit`` or ``@jit(static_argnames=...)``. Only for top-level programs.
     """
     if fun is None:
-        return functools.partial(jit, **kwargs)
-    opts = {**COMPILER_OPTIONS, **(kwargs.pop("compiler_options", None) or {})}
-    return jax.jit(fun, compiler_options=opts, **kwargs)
+        return functools.partial(jit, compiler_options=compiler_options, **kwargs)
+    opts = DEFAULT_COMPILER_OPTIONS if compiler_options is None else compiler_options
+    return _Jit(fun, opts, kwargs)
+
+
+def _aval_key(leaf) -> tuple:
+    if isinstance(leaf, (jax.Array, np.ndarray, np.generic)):
+        return (tuple(leaf.shape), str(leaf.dtype), bool(getattr(leaf, "weak_type", False)))
+    return (type(leaf).__name__, str(jnp.result_type(leaf)))   # Python scalars: weakly typed
+
+
+_AOT_CACHE: dict = {}
+_AOT_LOCK = threading.Lock()
+
+
+def aot(jitted, *args) -> tuple[Any, float]:
+    """Compile ``jitted`` for ``args`` ahead of time; return ``(executable, compile_seconds)``.
+
+    The executable is kept per (function, argument tree structure, shapes and
+    dtypes): a second call with arguments of the same structure returns it with
+    ``compile_seconds = 0.0``. Call the executable with arguments of exactly that
+    structure (``executable(*args)``). Thread-safe; compiles of different programs
+    may run concurrently (XLA compiles without the GIL).
+    """
+    leaves, treedef = jax.tree.flatten(args)
+    key = (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves))
+    with _AOT_LOCK:
+        hit = _AOT_CACHE.get(key)
+    if hit is not None:
+        return hit[1], 0.0
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    seconds = time.perf_counter() - t0
+    with _AOT_LOCK:
+        # keep ``jitted`` alive with its executable so that id() cannot be reused
+        _AOT_CACHE.setdefault(key, (jitted, compiled))
+    return compiled, seconds

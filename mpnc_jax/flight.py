@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
-from mpnc_jax.compile import jit
+from mpnc_jax.compile import aot, jit
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
 from mpnc_jax.progress import Progress
@@ -151,68 +151,84 @@ def fly_scan(spec: FlightSpec, s0, key) -> tuple[StepRecord, Any, FlightState]:
 
 
 #: The compiled programs :func:`fly` runs (``mpnc_jax.compile.jit``: per-program XLA
-#: options). Benchmarks lower these same objects, so they share fly's compile cache.
+#: options where the running XLA accepts them). :func:`fly` compiles them ahead of
+#: time through :func:`mpnc_jax.compile.aot`, so benchmarks that call ``aot`` on these
+#: same objects share fly's executables.
 init_jit = jit(init_flight)
 plan_jit = jit(plan_chunk)
 advance_jit = jit(advance_chunk)
 fly_scan_jit = jit(fly_scan)
 
 
-def _warm_up(spec: FlightSpec, fs: FlightState) -> None:
-    """Compile (and run once) the plan and advance programs, concurrently.
+def _compile_chunk_programs(spec: FlightSpec, fs: FlightState) -> tuple[Any, Any, float]:
+    """Compile the plan and advance programs ahead of time, concurrently; nothing runs.
 
     Each program is traced under the GIL, but XLA compiles without it, so the two
-    compiles overlap on a multi-core CPU (the flight state before and after a plan
-    has the same shapes, so advance can be warmed on ``fs``). Results are discarded;
-    the programs stay in the jit caches for the flight.
+    compiles overlap on a multi-core CPU. A plan keeps the flight state's shapes, so
+    both programs are lowered on the initial state. Returns (plan, advance, compile
+    wall seconds; 0 when both executables were already compiled in this process).
     """
     j0 = jnp.int32(0)
+    t0 = time.perf_counter()
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [pool.submit(lambda f=f: jax.block_until_ready(f(spec, fs, j0)))
-                   for f in (plan_jit, advance_jit)]
-        for fut in futures:
-            fut.result()   # re-raises a compile or run error from the worker
+        futures = [pool.submit(aot, f, spec, fs, j0) for f in (plan_jit, advance_jit)]
+        (plan_c, s_plan), (adv_c, s_adv) = (fut.result() for fut in futures)  # re-raises a compile error
+    return plan_c, adv_c, (time.perf_counter() - t0) if (s_plan or s_adv) else 0.0
 
 
-def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None) -> FlightResult:
-    """Fly ``spec`` from truth state ``s0 (n_state,)`` and return a :class:`FlightResult`.
-
-    ``jit_whole`` (default: ``not progress``) runs :func:`fly_scan` as one compiled
-    program; otherwise the flight runs chunk by chunk from Python with a progress
-    bar (``progress`` True or a label) and each update's latency measured
-    (``FlightResult.update_seconds``, one entry per chunk). Compiled programs are
-    cached per process: a second flight with the same shapes does not recompile.
-    ``compile_seconds`` is the first (compiling) call minus a steady call.
-    Validates ``s0`` eagerly (shape, finiteness).
-    """
+def check_initial_state(spec: FlightSpec, s0) -> jax.Array:
+    """``s0`` as an array after checking its shape ``(truth.n_state,)`` and finiteness (eager)."""
     s0 = jnp.asarray(s0)
     if s0.shape != (spec.truth.n_state,):
         raise ValueError(f"s0 must have shape ({spec.truth.n_state},), got {s0.shape}")
     if not bool(jnp.all(jnp.isfinite(s0))):
         raise ValueError("s0 contains non-finite values")
+    return s0
+
+
+def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_whole: bool | None = None,
+        status=None) -> FlightResult:
+    """Fly ``spec`` from truth state ``s0 (n_state,)`` and return a :class:`FlightResult`.
+
+    ``jit_whole`` (default: ``not progress``) runs :func:`fly_scan` as one compiled
+    program; otherwise the flight runs chunk by chunk from Python with a progress
+    bar (``progress`` True or a label) and each update's latency measured
+    (``FlightResult.update_seconds``, one entry per chunk).
+
+    Every program is compiled ahead of time (``lower().compile()``, timed on its own
+    as ``compile_seconds``) and then run exactly once: the flight is never flown
+    twice to time it and no update is run and discarded. Executables are kept per
+    process (:func:`mpnc_jax.compile.aot`): a second flight with the same shapes
+    compiles nothing (``compile_seconds`` 0). ``wall_seconds`` is the run alone.
+    ``status``: optional callable taking one line of text, told when compiling
+    starts (the CLI prints it). Validates ``s0`` eagerly (shape, finiteness).
+    """
+    s0 = check_initial_state(spec, s0)
     key = jax.random.PRNGKey(0) if key is None else key
     if jit_whole is None:
         jit_whole = not progress
+    say = status or (lambda _msg: None)
     if jit_whole:
-        t0 = time.perf_counter()
-        jax.block_until_ready(fly_scan_jit(spec, s0, key))
+        say("compiling the flight program")
+        compiled, comp_s = aot(fly_scan_jit, spec, s0, key)
         t1 = time.perf_counter()
-        recs, pinfo, fs = jax.block_until_ready(fly_scan_jit(spec, s0, key))
-        t2 = time.perf_counter()
-        return FlightResult(recs, pinfo, fs, None, t2 - t1, max(t1 - t0 - (t2 - t1), 0.0))
+        recs, pinfo, fs = jax.block_until_ready(compiled(spec, s0, key))
+        return FlightResult(recs, pinfo, fs, None, time.perf_counter() - t1, comp_s)
 
-    t0 = time.perf_counter()
-    fs = jax.block_until_ready(init_jit(spec, s0, key))
-    _warm_up(spec, fs)
+    say("compiling the controller update and flight-step programs")
+    init_c, comp_init = aot(init_jit, spec, s0, key)
+    fs = jax.block_until_ready(init_c(spec, s0, key))
+    plan_c, adv_c, comp_chunks = _compile_chunk_programs(spec, fs)
+    comp_s = comp_init + comp_chunks
     t1 = time.perf_counter()
     bar = Progress(spec.n_chunks, desc=progress if isinstance(progress, str) else "flight", enabled=bool(progress))
     pinfos, recs, lat = [], [], []
     for j in range(spec.n_chunks):
         jj = jnp.int32(j)
         ta = time.perf_counter()
-        fs, pinfo = jax.block_until_ready(plan_jit(spec, fs, jj))
+        fs, pinfo = jax.block_until_ready(plan_c(spec, fs, jj))
         lat.append(time.perf_counter() - ta)
-        fs, rec = advance_jit(spec, fs, jj)
+        fs, rec = adv_c(spec, fs, jj)
         pinfos.append(pinfo)
         recs.append(rec)
         bar.update(1, crashed=(int(fs.code) != 0) if j % 8 == 7 else None)
@@ -222,9 +238,7 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     lat = np.asarray(lat)
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     records = _flatten_chunks(stack(recs), spec.n_steps)
-    # the warm-up ran one plan and one advance besides compiling them
-    per_chunk = (t2 - t1) / spec.n_chunks
-    return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, max(t1 - t0 - per_chunk, 0.0))
+    return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, comp_s)
 
 
 def crash_summary(final: FlightState, dt: float) -> dict:

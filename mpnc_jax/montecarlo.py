@@ -253,16 +253,14 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     ``results``: wind level -> :class:`MonteCarloResult`. Plots: ``mc_cost_hist.png``,
     ``mc_error_hist.png`` (survivors' rms position error), ``mc_crash_rate.png`` (crash
     rate against wind level), ``mc_paths.png`` (spaghetti plot, north-east plane, with the
-    path's ``waypoints (W, 3)`` NED ft when given).
+    path's ``waypoints (W, 3)`` NED ft when given). The data files are written first;
+    a plot that fails is reported as a warning on stderr and the rest is kept.
+    Figures are built without pyplot (no matplotlib backend is selected or changed).
     """
     import csv
     import json
     import os
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import sys
 
     os.makedirs(out_dir, exist_ok=True)
     rows = [r for res in results.values() for r in res.rows]
@@ -278,9 +276,26 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
         w.writeheader()
         w.writerows(rows)
     files.append(p)
+    try:
+        files += _write_plots(out_dir, results, waypoints)
+    except Exception as err:  # noqa: BLE001 - plots must never cost the computed results
+        print(f"mpnc_jax.montecarlo: warning: plots not written: {type(err).__name__}: {err}", file=sys.stderr)
+    return files
+
+
+def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
+    import os
+
+    from matplotlib.figure import Figure
+
+    files = []
+
+    def subplots(figsize):
+        fig = Figure(figsize=figsize)
+        return fig, fig.add_subplot()
 
     def hist(key, fname, xlabel, survivors):
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = subplots(figsize=(6, 4))
         for wl, res in results.items():
             v = np.asarray([r[key] for r in res.rows if not (survivors and r["crashed"])], dtype=float)
             v = v[np.isfinite(v)]
@@ -295,12 +310,11 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
         fig.tight_layout()
         fp = os.path.join(out_dir, fname)
         fig.savefig(fp, dpi=110)
-        plt.close(fig)
         files.append(fp)
 
     hist("cost", "mc_cost_hist.png", "flight cost (eq. 3, all flights)", False)
     hist("rms_position_error_ft", "mc_error_hist.png", "rms position error, ft (survivors)", True)
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = subplots(figsize=(5, 3.5))
     levels = list(results)
     ax.bar(levels, [100 * results[w].summary["crash_rate"] for w in levels])
     ax.set_ylabel("crash rate, %")
@@ -308,9 +322,8 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     fig.tight_layout()
     fp = os.path.join(out_dir, "mc_crash_rate.png")
     fig.savefig(fp, dpi=110)
-    plt.close(fig)
     files.append(fp)
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = subplots(figsize=(6, 6))
     for i, (wl, res) in enumerate(results.items()):
         for j, path in enumerate(res.paths[:200]):
             ax.plot(path[:, 1], path[:, 0], color=f"C{i}", lw=0.6, alpha=0.4, label=wl if j == 0 else None)
@@ -324,6 +337,5 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     fig.tight_layout()
     fp = os.path.join(out_dir, "mc_paths.png")
     fig.savefig(fp, dpi=110)
-    plt.close(fig)
     files.append(fp)
     return files

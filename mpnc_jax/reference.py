@@ -70,7 +70,7 @@ from mpnc_jax.systems.helicopter.design import (
 
 __all__ = [
     "PAPER_CORNERS", "PAPER_FILLET_RADII", "PAPER_DT",
-    "ReferencePath", "paper_path", "n_samples",
+    "ReferencePath", "paper_path", "paper_path_length", "paper_max_speed", "n_samples",
     "wrap_angle", "desired_state", "tracking_error", "error_jacobian", "PathTask",
 ]
 
@@ -286,12 +286,30 @@ def paper_path(speed=20.0, ramp_accel=4.0, hold=4.0) -> ReferencePath:
     )
 
 
+def paper_path_length() -> float:
+    """Arc length of the paper's test path, ft (692.96)."""
+    return float(_fillet_geometry(PAPER_CORNERS, PAPER_FILLET_RADII)[0][-1])
+
+
+def paper_max_speed(ramp_accel: float = 4.0) -> float:
+    """Highest target speed the paper path's profile reaches, ft/s: ``sqrt(ramp_accel * length)``.
+
+    Above it the trapezoidal profile is triangular and peaks at this value, so a
+    requested ``speed`` beyond it would not be flown (52.64 ft/s with the default
+    4 ft/s^2 ramps).
+    """
+    return math.sqrt(float(ramp_accel) * paper_path_length())
+
+
+_duration = jax.jit(lambda path: path.duration)
+
+
 def n_samples(path: ReferencePath, dt: float = PAPER_DT) -> int:
     """Number of samples of ``dt`` (s) covering ``path.duration``: ``ceil(duration / dt)``.
 
     Needs a concrete path (it sizes a ``lax.scan``).
     """
-    return int(math.ceil(float(path.duration) / float(dt) - 1e-9))
+    return int(math.ceil(float(_duration(path)) / float(dt) - 1e-9))
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:

@@ -17,13 +17,14 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.control.feedback import HeadingLQController, LQController, SDREController, design_lq_gain
 from mpnc_jax.flight import FlightSpec
 from mpnc_jax.mpnc.cost import CostWeights
-from mpnc_jax.reference import PathTask, n_samples, paper_path
+from mpnc_jax.reference import PathTask, n_samples, paper_max_speed, paper_path, paper_path_length
 from mpnc_jax.systems.helicopter.plant import HelicopterCrashMonitor, HelicopterPlant, hover_plant
 
 CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc")
@@ -52,25 +53,42 @@ class HelicopterScenario(NamedTuple):
 _PLANT_CACHE: dict = {}
 
 
+def check_speed(speed: float) -> float:
+    """Validate a test-path target speed: finite, in ``(0, paper_max_speed()]`` ft/s."""
+    vmax = paper_max_speed()
+    if not (isinstance(speed, (int, float, np.floating, np.integer)) and math.isfinite(speed) and 0 < speed <= vmax):
+        raise ValueError(f"speed must lie in (0, {vmax:.1f}] ft/s: the test path's speed profile "
+                         f"(4 ft/s^2 ramps over {paper_path_length():.0f} ft) peaks at {vmax:.1f} ft/s; got {speed}")
+    return float(speed)
+
+
+@jax.jit
+def _start_state(plant: HelicopterPlant, path):
+    pos0, _, psi0 = path.target(0.0)
+    s0 = plant.initial_state(pos0, psi0)
+    return s0, plant.observe(s0)
+
+
 def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plant: HelicopterPlant | None = None,
-                        weights: CostWeights | None = None) -> HelicopterScenario:
+                        weights: CostWeights | None = None, status=None) -> HelicopterScenario:
     """The paper's test flight at target ``speed`` ft/s: plant trimmed in hover at the start.
 
-    The hover plant (trim + quasi-steady control linearization) is cached per
-    altitude within the process.
+    ``speed`` must lie in ``(0, paper_max_speed()]`` (52.6 ft/s; ``ValueError``
+    otherwise). The hover plant (trim + quasi-steady control linearization) is
+    cached per altitude within the process. ``status``: optional callable told one
+    line per set-up phase (trimming, linearizing, designing).
     """
-    if not (math.isfinite(speed) and speed > 0):
-        raise ValueError(f"speed must be a finite positive number of ft/s, got {speed}")
+    check_speed(speed)
     if plant is None:
         if altitude_ft not in _PLANT_CACHE:
-            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft)
+            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status)
         plant = _PLANT_CACHE[altitude_ft]
     path = paper_path(speed)
     task = PathTask(path=path, trim_attitude=plant.trim_attitude, dt=plant.dt)
-    pos0, _, psi0 = path.target(0.0)
-    s0 = plant.initial_state(pos0, psi0)
+    s0, x0 = _start_state(plant, path)
     weights = default_weights() if weights is None else weights
-    x0 = plant.observe(s0)
+    if status is not None:
+        status("designing the hover LQ gain")
     K = design_lq_gain(plant, x0, weights.Q, weights.R)
     return HelicopterScenario(plant, task, weights, HelicopterCrashMonitor(), s0, n_samples(path, plant.dt), K)
 

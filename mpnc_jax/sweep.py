@@ -43,12 +43,26 @@ def batched_flights(sc, controller, speeds) -> tuple:
     return jit(jax.vmap(one))(speeds)
 
 
-def speed_sweep(names, speeds, *, out=None, progress=True):
-    """Sweep controllers ``names`` over ``speeds`` (ft/s). Returns (markdown table, first failure per name)."""
-    sc = helicopter_scenario(float(speeds[0]))
+#: Controllers a sweep can fly (feedback laws: one vmapped program per controller).
+SWEEP_CONTROLLERS = ("lq", "lq-heading", "sdre")
+
+
+def speed_sweep(names, speeds, *, out=None, progress=True, status=None):
+    """Sweep controllers ``names`` over ``speeds`` (ft/s). Returns (markdown table, first failure per name).
+
+    With ``out``, ``sweep.json`` is rewritten after every controller, so a later
+    failure keeps the finished rows. ``status``: optional callable told one line per phase.
+    """
+    bad = [n for n in names if n not in SWEEP_CONTROLLERS]
+    if bad or not names:
+        raise ValueError(f"speed_sweep: controllers must be a non-empty list from {', '.join(SWEEP_CONTROLLERS)}, "
+                         f"got {list(names)}")
+    say = status or (lambda _msg: None)
+    sc = helicopter_scenario(float(speeds[0]), status=status)
     rows, first_fail = [], {}
     bar = Progress(len(names), desc="sweep", enabled=progress)
     for name in names:
+        say(f"{name}: compiling and flying {len(speeds)} speeds as one batch")
         ctrl = make_controller(name, sc)
         t0 = time.perf_counter()
         recs, final = jax.block_until_ready(batched_flights(sc, ctrl, speeds))
@@ -67,6 +81,8 @@ def speed_sweep(names, speeds, *, out=None, progress=True):
             rows.append(row)
             if codes[i] and first_fail[name] is None:
                 first_fail[name] = {"speed_ftps": float(v), "reason": row["crash_reason"], "time_s": row["crash_time_s"]}
+        if out:
+            _write_sweep(out, rows, first_fail)
         bar.update(1)
     bar.close()
     lines = ["| speed [ft/s] | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -77,8 +93,12 @@ def speed_sweep(names, speeds, *, out=None, progress=True):
             cells.append(f"crash @ {r['crash_time_s']:.1f}s ({r['crash_reason']})" if r["crashed"]
                          else f"ok (max err {r['max_position_error_ft']:.1f} ft)")
         lines.append(f"| {v:g} | " + " | ".join(cells) + " |")
-    if out:
-        os.makedirs(out, exist_ok=True)
-        with open(os.path.join(out, "sweep.json"), "w") as fh:
-            json.dump({"rows": rows, "first_failure": first_fail}, fh, indent=2)
     return "\n".join(lines), first_fail
+
+
+def _write_sweep(out: str, rows: list, first_fail: dict) -> None:
+    os.makedirs(out, exist_ok=True)
+    tmp = os.path.join(out, "sweep.json.tmp")
+    with open(tmp, "w") as fh:
+        json.dump({"rows": rows, "first_failure": first_fail}, fh, indent=2)
+    os.replace(tmp, os.path.join(out, "sweep.json"))

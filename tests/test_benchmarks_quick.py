@@ -128,3 +128,17 @@ def test_flight_quick_via_dispatcher(out, capsys):
     assert rep["rows"][2]["per_flight_s"] > 0 and (out / "flight.csv").exists()
     assert tasks[4].startswith("context: LQ flight") and "LQ batch" in tasks[5]
     assert any(n.startswith("SDRE minus LQ per sample") for n in rep["notes"])
+
+
+def test_startup_quick_times_a_cold_and_a_warm_cli_process():
+    from benchmarks import startup
+
+    rep = startup.run(quick=True, argv=["--commands", "trim"])
+    rows = {r["cache"]: r for r in rep["rows"]}
+    assert set(rows) == {"cold", "warm"}
+    assert all(r["command"] == "mpnc trim --json" and r["wall_s"] > 0 for r in rows.values())
+    # phases are read from the CLI's timeline of a flight command
+    ph = startup.phases(10.0, {"total_s": 9.0, "phases": [
+        {"t_s": 0.1, "phase": "trimming"}, {"t_s": 2.0, "phase": "linearizing"},
+        {"t_s": 3.0, "phase": "sdre: compiling"}, {"t_s": 6.5, "phase": "sdre: flown in 0.2 s"}]})
+    assert ph == {"startup_s": 1.0, "trim_s": 1.9, "linearize_design_s": 1.0, "flights_s": 3.5, "finish_s": 2.5}

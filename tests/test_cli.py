@@ -1,5 +1,9 @@
 """The `mpnc` command line, in-process (shares the cached hover plant with other tests)."""
+import argparse
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -7,8 +11,20 @@ import pytest
 from mpnc_jax import cli
 
 
+class WorkStarted(Exception):
+    pass
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any JAX set-up (the first expensive step of every command) fails the test."""
+    def boom(*a, **k):
+        raise WorkStarted("expensive work started before the argument error")
+    monkeypatch.setattr(cli, "setup_jax", boom)
+
+
 def test_trim_json_has_the_documented_keys(capsys):
-    assert cli.main(["trim", "--json"]) == 0
+    assert cli.main(["trim", "--json", "--no-cache"]) == 0
     rep = json.loads(capsys.readouterr().out)
     for k in ("controls_deg", "theta_deg", "phi_deg", "lambda0", "power_hp"):
         assert k in rep
@@ -20,31 +36,147 @@ def test_trim_json_has_the_documented_keys(capsys):
 
 def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     out = tmp_path / "run"
-    assert cli.main(["fly", "--controller", "sdre", "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "sdre" in text and "cost" in text
+    assert cli.main(["fly", "--controller", "sdre", "--out", str(out), "--cache-dir", str(tmp_path / "cache")]) == 0
+    cap = capsys.readouterr()
+    assert "sdre" in cap.out and "cost" in cap.out
+    # status lines say what the set-up is doing, and where the compilation cache is
+    for phrase in ("compilation cache: " + str(tmp_path / "cache"), "trimming", "linearizing", "compiling"):
+        assert phrase in cap.err, phrase
     res = json.loads((out / "result.json").read_text())
     for k in ("controller", "speed_ftps", "cost", "crashed", "crash_time_s", "rms_position_error_ft",
               "max_position_error_ft", "control_effort", "wall_seconds"):
         assert k in res, k
     assert res["controller"] == "sdre" and res["speed_ftps"] == 20.0
+    assert json.loads((out / "result_sdre.json").read_text()) == res
     traj = np.load(out / "trajectory_sdre.npz")
     assert traj["s"].shape[1] == 26 and traj["u"].shape[1] == 4
     # the cost in the JSON is the sum of the per-sample costs saved in the trajectory
     assert res["cost"] == pytest.approx(float(traj["cost"].sum()), rel=1e-12)
     for png in ("path3d_sdre.png", "controls_sdre.png"):
         assert (out / png).stat().st_size > 10_000
+    phases = json.loads((out / "timings.json").read_text())["phases"]
+    assert [p["t_s"] for p in phases] == sorted(p["t_s"] for p in phases)
+    assert os.listdir(tmp_path / "cache")           # the persistent cache was written
+
+
+def test_a_failing_plot_loses_no_result(tmp_path, capsys, monkeypatch):
+    from mpnc_jax import plots
+
+    def broken(*a, **k):
+        raise RuntimeError("no fonts today")
+    monkeypatch.setattr(plots, "plot_path_3d", broken)
+    out = tmp_path / "run"
+    assert cli.main(["fly", "--controller", "lq-heading", "--out", str(out), "--no-cache", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: could not write path3d_lq-heading.png" in err and "no fonts today" in err
+    assert json.loads((out / "result.json").read_text())["controller"] == "lq-heading"
+    assert (out / "trajectory_lq-heading.npz").exists() and (out / "controls_lq-heading.png").exists()
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["fly", "--controller", "mpnc", "--horizon", "3", "--update", "5"], "horizon"),
-    (["fly", "--controller", "mpnc", "--alpha", "1.5"], "alpha"),
-    (["fly", "--controller", "sdre", "--speed", "-3"], "speed"),
-    (["fly", "--controller", "pid"], "invalid choice"),
-    (["fly", "--controller", "mpnc", "--level", "7"], "invalid choice"),
+    (["fly", "--controller", "mpnc", "--horizon", "3", "--update", "5"], "--horizon (3) must be >= --update (5)"),
+    (["fly", "--controller", "mpnc", "--alpha", "1.5"], "--alpha must lie in [0, 1]"),
+    (["fly", "--controller", "sdre", "--speed", "-3"], "--speed must lie in (0, 52.6] ft/s"),
+    (["fly", "--controller", "sdre", "--speed", "1e6"], "peaks at 52.6 ft/s"),
+    (["fly", "--controller", "sdre", "--speed", "nan"], "--speed must lie in"),
+    (["fly", "--controller", "pid"], "invalid choice: 'pid'"),
+    (["fly", "--controller", "mpnc", "--level", "7"], "invalid choice: '7'"),
+    (["compare", "--controllers", ""], "--controllers: empty list"),
+    (["compare", "--controllers", "sdre,pid"], "unknown name(s) pid; choose from lq, lq-heading, sdre, mpnc"),
+    (["compare", "--controllers", "sdre,sdre"], "repeated name(s) sdre"),
+    (["compare", "--speed", "0"], "--speed must lie in (0, 52.6]"),
+    (["sweep", "--speeds", ""], "--speeds: empty"),
+    (["sweep", "--speeds", "abc"], "'abc' is not a number"),
+    (["sweep", "--speeds", "10,"], "empty item in '10,'"),
+    (["sweep", "--speeds", "-5,10"], "got -5.0"),
+    (["sweep", "--speeds", "10:5:1"], "HI >= LO"),
+    (["sweep", "--speeds", "5:60:5"], "got 55.0"),
+    (["sweep", "--controllers", ""], "--controllers: empty list"),
+    (["sweep", "--controllers", "mpnc"], "unknown name(s) mpnc; choose from lq, lq-heading, sdre"),
+    (["trim", "--altitude", "nan"], "--altitude must lie in [0, 20000] ft"),
+    (["trim", "--speed", "1e6"], "--speed must lie in [0, 250] ft/s"),
+    (["trim", "--speed", "-1"], "--speed must lie in [0, 250] ft/s"),
+    (["montecarlo", "--controller", "sdre", "--n", "0", "--out", "{tmp}/mc"], "--n must be positive"),
+    (["montecarlo", "--controller", "sdre", "--n", "2", "--wind", "gale", "--out", "{tmp}/mc"],
+     "--wind: unknown name(s) gale"),
+    (["montecarlo", "--controller", "sdre", "--n", "2", "--uncertainty", "-1", "--out", "{tmp}/mc"],
+     "--uncertainty must be finite and >= 0"),
+    (["montecarlo", "--controller", "sdre", "--n", "2"], "the following arguments are required: --out"),
+    (["fly", "--controller", "sdre", "--out", "{file}"], "exists and is not a directory"),
+    (["fly", "--controller", "sdre", "--out", "/proc/mpnc-cannot-write-here"], "cannot write there"),
+    (["montecarlo", "--controller", "sdre", "--n", "2", "--out", "{file}/mc"], "cannot write there"),
 ])
-def test_bad_arguments_fail_before_compiling(argv, msg, capsys):
+def test_bad_arguments_fail_with_one_line_before_any_work(argv, msg, tmp_path, capsys, no_work):
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    argv = [a.replace("{tmp}", str(tmp_path)).replace("{file}", str(f)) for a in argv]
+    assert cli.main(argv) == cli.EXIT_USAGE
+    cap = capsys.readouterr()
+    assert msg in cap.err
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"mpnc {argv[0]}: error: "), cap.err
+    assert cap.out == ""
+
+
+def test_the_entry_point_prints_no_traceback(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mpnc_jax.cli", "sweep", "--speeds", "abc"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == "mpnc sweep: error: --speeds: 'abc' is not a number"
+
+
+def test_montecarlo_says_when_its_flights_are_identical(tmp_path, capsys, no_work):
+    with pytest.raises(WorkStarted):
+        cli.main(["montecarlo", "--controller", "sdre", "--n", "8", "--out", str(tmp_path / "mc")])
+    assert "all 8 flights are identical" in capsys.readouterr().err
+    with pytest.raises(WorkStarted):
+        cli.main(["montecarlo", "--controller", "sdre", "--n", "8", "--wind", "light", "--out", str(tmp_path / "mc")])
+    assert "identical" not in capsys.readouterr().err
+
+
+def test_cache_location_follows_flag_and_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("MPNC_CACHE_DIR", str(tmp_path / "env-cache"))
+    assert cli.default_cache_dir() == str(tmp_path / "env-cache")
+    for off in ("off", "0", ""):
+        monkeypatch.setenv("MPNC_CACHE_DIR", off)
+        assert cli.default_cache_dir() is None
+    monkeypatch.delenv("MPNC_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.default_cache_dir() == str(tmp_path / "xdg" / "mpnc_jax" / "jax")
+
+
+def _subparsers(parser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices
+    return {}
+
+
+def test_every_flag_has_help_and_shows_its_default():
+    parser = cli.build_parser()
+    subs = _subparsers(parser)
+    assert set(subs) == {"trim", "fly", "compare", "sweep", "montecarlo"}
+    for name, sub in subs.items():
+        text = sub.format_help()
+        assert "exit status" in text
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"mpnc {name} {action.option_strings}: no help text"
+            shown = sub._get_formatter()._get_help_string(action)
+            if action.default not in (None, False) and not action.required:
+                assert "default" in shown, f"mpnc {name} {action.option_strings}: default not shown"
+
+
+@pytest.mark.parametrize("name", ["riccati", "flight", "mpnc", "levels", "grid", "peers", "montecarlo", "startup"])
+def test_benchmark_help_says_what_it_measures(name, capsys):
+    from benchmarks.__main__ import REGISTRY, main
+
     with pytest.raises(SystemExit) as ex:
-        cli.main(argv)
-    assert ex.value.code == 2
-    assert msg in capsys.readouterr().err
+        main([name, "--help"])
+    assert ex.value.code == 0
+    text = capsys.readouterr().out
+    assert f"python -m benchmarks {name}" in text
+    doc = __import__(REGISTRY[name], fromlist=["_"]).__doc__.strip().splitlines()[0]
+    assert doc in text                       # what it measures, from the module's own docstring
+    assert "--quick" in text and "--out" in text

@@ -12,8 +12,14 @@ import jax.numpy as jnp
 
 from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
-from mpnc_jax.control.lqr import dlqr
+from mpnc_jax.linalg.riccati import solve_dare_certified
 from mpnc_jax.control.sdre import sdre_gain
+
+
+@jax.jit
+def _lq_gain(plant, x, Q, R):
+    Phi, Gamma = plant.sdc(x)
+    return solve_dare_certified(Phi, Gamma, Q, R).K
 
 
 def design_lq_gain(plant, x_design, Q, R):
@@ -23,8 +29,7 @@ def design_lq_gain(plant, x_design, Q, R):
     when the SDC is evaluated at the design point (A(x0) x0 = f(x0) family).
     Raises ``ValueError`` when the design pair has no stabilizing solution.
     """
-    Phi, Gamma = plant.sdc(jnp.asarray(x_design))
-    K, P, _ = dlqr(Phi, Gamma, Q, R)
+    K = _lq_gain(plant, jnp.asarray(x_design), jnp.asarray(Q), jnp.asarray(R))
     if not bool(jnp.all(jnp.isfinite(K))):
         raise ValueError("LQ design failed: (Phi, Gamma) at x_design is not stabilizable/detectable for Q, R")
     return K

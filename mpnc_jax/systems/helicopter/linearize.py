@@ -30,9 +30,19 @@ def fast_indices(p: HelicopterParams) -> tuple[int, ...]:
 
 
 @jax.jit
+def deriv_and_jacobians(p: HelicopterParams, s: jax.Array, c: jax.Array):
+    """``(s_dot (26,), A = d deriv/ds (26, 26), B = d deriv/dc (26, 4))`` in one program.
+
+    The Newton trim and :func:`linearize` both run this compiled program, so a
+    process compiles the truth model's Jacobian once.
+    """
+    (A, B), d = jax.jacfwd(lambda s, c: (truth.deriv(p, s, c),) * 2, argnums=(0, 1), has_aux=True)(s, c)
+    return d, A, B
+
+
 def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Continuous Jacobians ``A = d deriv/ds`` (26, 26) and ``B = d deriv/dc`` (26, 4)."""
-    A, B = jax.jacfwd(truth.deriv, argnums=(1, 2))(p, s, c)
+    _, A, B = deriv_and_jacobians(p, s, c)
     return A, B
 
 

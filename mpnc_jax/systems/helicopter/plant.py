@@ -16,6 +16,7 @@ deviations from it. Build with :func:`hover_plant` (trims in float64).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -93,19 +94,30 @@ class HelicopterPlant(Plant):
         return s.at[8].set(jnp.asarray(psi, s.dtype))
 
 
-def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0) -> HelicopterPlant:
-    """Trim at hover at ``altitude_ft`` and build the plant (eager; needs float64)."""
+def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0, *, status=None) -> HelicopterPlant:
+    """Trim at hover at ``altitude_ft`` and build the plant (eager; needs float64).
+
+    ``status``: optional callable told one line per phase (trimming, linearizing).
+    """
     params = HelicopterParams() if params is None else params
-    tr = trim(params, 0.0, altitude_ft)
+    tr = trim(params, 0.0, altitude_ft, status=status)
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
+    if status is not None:
+        status("linearizing the truth model at trim (quasi-steady rotor, inflow and servos)")
     A, B = linearize(params, tr.s, tr.c)
     # residualize the dynamic non-rigid states (rotor, inflow, servo; the tail inflow
     # only when it is dynamic); rows come out in controller order
-    keep = np.concatenate([np.arange(12), np.asarray(fast_indices(params), dtype=np.int64)])
-    A, B = A[np.ix_(keep, keep)], B[keep]
-    B_r = design.quasi_steady_input(A, B, np.asarray(design.TRUTH_TO_CONTROLLER))
+    keep = tuple(range(12)) + tuple(int(i) for i in fast_indices(params))
+    B_r = _quasi_steady_B(A, B, keep)
     return HelicopterPlant(params=params, c_trim=tr.c, s_trim=tr.s, B_r=B_r)
+
+
+@functools.partial(jax.jit, static_argnames="keep")
+def _quasi_steady_B(A, B, keep: tuple):
+    """``B_r (12, 4)`` of the truth linearization restricted to ``keep`` (one compiled program)."""
+    idx = np.asarray(keep)
+    return design.quasi_steady_input(A[np.ix_(idx, idx)], B[idx], np.asarray(design.TRUTH_TO_CONTROLLER))
 
 
 class HelicopterCrashMonitor(CrashMonitor):

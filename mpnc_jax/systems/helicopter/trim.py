@@ -6,8 +6,8 @@ equilibrium, servo outputs equal to the commands. Unknowns (13; 12 with the
 quasi-steady tail inflow): theta0, theta1c, theta1s, thetaT, phi, theta,
 beta0, beta1c, beta1s, lambda0, lambda1c, lambda1s[, lambdaT]. Residuals: the
 derivatives of u v w p q r, the three flap accelerations, the three inflow
-rates[, lambdaT rate]. Newton with the exact Jacobian (jax.jacfwd), a fixed
-number of iterations, continuation in speed if a direct solve fails.
+rates[, lambdaT rate]. Newton with the exact Jacobian (jax.jacfwd) until the
+residual reaches its round-off floor, continuation in speed if a direct solve fails.
 
 Needs ``jax_enable_x64`` (call ``mpnc_jax.enable_x64()``); raises otherwise.
 """
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.systems.helicopter import truth
+from mpnc_jax.systems.helicopter.linearize import deriv_and_jacobians
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 _DEG = math.pi / 180.0
@@ -83,53 +84,103 @@ def _residual(p: HelicopterParams, z, speed, altitude):
 
 
 @jax.jit
-def _newton(p: HelicopterParams, z0, speed, altitude):
-    fun = lambda z: _residual(p, z, speed, altitude)  # noqa: E731
+def _assemble_jacobian(p: HelicopterParams, z, speed, altitude):
+    """(s, c) at the unknowns ``z`` and their Jacobians ``ds/dz`` (26, n), ``dc/dz`` (4, n)."""
+    (dS, dC), (s, c) = jax.jacfwd(lambda z: (_assemble(p, z, speed, altitude),) * 2, has_aux=True)(z)
+    return s, c, dS, dC
 
-    def body(_, z):
-        r = fun(z)
-        J = jax.jacfwd(fun)(z)
-        dz = jnp.linalg.solve(J, r)
+
+def _residual_rows(p: HelicopterParams) -> np.ndarray:
+    rows = list(range(0, 6)) + list(range(15, 21))
+    return np.asarray(rows + ([21] if p.tail_inflow_dynamic else []))
+
+
+def _newton(p: HelicopterParams, z0, speed: float, altitude: float):
+    """Damped Newton on the trim residual; returns (z, residual) as numpy arrays.
+
+    Each iteration runs two compiled programs: :func:`_assemble_jacobian` (small)
+    and :func:`~mpnc_jax.systems.helicopter.linearize.deriv_and_jacobians`, the same
+    program that linearizes the trimmed plant, so trim and linearization compile the
+    truth model's Jacobian once. Stops at the round-off floor (``||r|| < 1e-3 *
+    RESIDUAL_TOL``, or no halving of ``||r||`` over three iterations once below
+    ``RESIDUAL_TOL``) or after ``_N_NEWTON`` iterations.
+    """
+    rows = _residual_rows(p)
+    z = np.asarray(z0, dtype=np.float64)
+    best, stalled = np.inf, 0
+    r = None
+    for _ in range(_N_NEWTON + 1):
+        s, c, dS, dC = _assemble_jacobian(p, jnp.asarray(z), speed, altitude)
+        d, A, B = (np.asarray(a) for a in deriv_and_jacobians(p, s, c))
+        r = d[rows]
+        rn = float(np.linalg.norm(r)) if np.all(np.isfinite(r)) else np.inf
+        if not np.isfinite(rn) or rn < 1e-3 * RESIDUAL_TOL:
+            break
+        if rn < RESIDUAL_TOL:
+            stalled = stalled + 1 if rn > 0.5 * best else 0
+            if stalled >= 3:
+                break
+        best = min(best, rn)
+        J = (A @ np.asarray(dS) + B @ np.asarray(dC))[rows]
+        try:
+            dz = np.linalg.solve(J, r)
+        except np.linalg.LinAlgError:
+            break
         # guard against wild first steps far from trim: at most 0.5 (rad) on any unknown
-        scale = jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.max(jnp.abs(dz)), 1e-300))
-        return z - scale * dz
-
-    z = jax.lax.fori_loop(0, _N_NEWTON, body, z0)
-    r = fun(z)
+        z = z - min(1.0, 0.5 / max(float(np.max(np.abs(dz))), 1e-300)) * dz
     return z, r
 
 
+#: Trim speeds accepted by :func:`trim`, ft/s: level flight up to the crash monitor's
+#: airspeed envelope (``HelicopterCrashMonitor.max_speed_ftps``).
+MAX_TRIM_SPEED_FTPS = 250.0
+#: Trim altitudes accepted by :func:`trim`, ft: from the ground to the UH-60's service
+#: ceiling class (the ISA troposphere density model holds well beyond it).
+MAX_TRIM_ALTITUDE_FT = 20000.0
+
+
+def check_trim_point(speed_ftps: float, altitude_ft: float) -> tuple[float, float]:
+    """Validate a trim point (finite, ``0 <= speed <= 250`` ft/s, ``0 <= altitude <= 20000`` ft)."""
+    speed, alt = float(speed_ftps), float(altitude_ft)
+    if not (math.isfinite(speed) and 0.0 <= speed <= MAX_TRIM_SPEED_FTPS):
+        raise ValueError(f"trim speed must lie in [0, {MAX_TRIM_SPEED_FTPS:g}] ft/s (level flight inside the "
+                         f"model's airspeed envelope), got {speed_ftps}")
+    if not (math.isfinite(alt) and 0.0 <= alt <= MAX_TRIM_ALTITUDE_FT):
+        raise ValueError(f"trim altitude must lie in [0, {MAX_TRIM_ALTITUDE_FT:g}] ft, got {altitude_ft}")
+    return speed, alt
+
+
 def trim(p: HelicopterParams, speed_ftps: float = 0.0, altitude_ft: float = 100.0,
-         guess=None) -> TrimResult:
+         guess=None, status=None) -> TrimResult:
     """Trim at level ``speed_ftps`` (ft/s, along the heading) and ``altitude_ft`` (ft).
 
-    Called eagerly (Python control flow for continuation). ``guess``: optional
-    unknown vector (see module docstring) to start from.
+    Called eagerly (Python control flow for Newton and continuation). ``guess``:
+    optional unknown vector (see module docstring) to start from. Raises
+    ``ValueError`` outside ``[0, MAX_TRIM_SPEED_FTPS]`` ft/s and
+    ``[0, MAX_TRIM_ALTITUDE_FT]`` ft. ``status``: optional callable told one line
+    when trimming starts.
     """
     _require_x64()
-    speed = float(speed_ftps)
-    alt = float(altitude_ft)
-    if not (math.isfinite(speed) and math.isfinite(alt)):
-        raise ValueError(f"speed and altitude must be finite, got {speed_ftps}, {altitude_ft}")
-    if speed < 0.0:
-        raise ValueError(f"speed_ftps must be >= 0 (level forward flight), got {speed}")
+    speed, alt = check_trim_point(speed_ftps, altitude_ft)
     z0 = _default_guess(p) if guess is None else jnp.asarray(guess, dtype=jnp.float64)
     if z0.shape != (_n_unknowns(p),):
         raise ValueError(f"guess must have shape ({_n_unknowns(p)},), got {z0.shape}")
+    if status is not None:
+        status(f"trimming the helicopter at {speed:g} ft/s, {alt:g} ft")
     z, r = _newton(p, z0, speed, alt)
-    if not (np.all(np.isfinite(np.asarray(r))) and float(jnp.linalg.norm(r)) < RESIDUAL_TOL):
+    if not (np.all(np.isfinite(r)) and float(np.linalg.norm(r)) < RESIDUAL_TOL):
         # continuation from hover in 10 ft/s increments
         z = _default_guess(p)
         n = max(1, int(math.ceil(speed / 10.0)))
         for k in range(n + 1):
             z, r = _newton(p, z, speed * k / n, alt)
-    s, c = _assemble(p, z, speed, alt)
-    rn = jnp.linalg.norm(r)
-    return TrimResult(s=s, c=c, residual=r, residual_norm=rn,
-                      converged=jnp.logical_and(jnp.all(jnp.isfinite(r)), rn < RESIDUAL_TOL))
+    s, c, _, _ = _assemble_jacobian(p, jnp.asarray(z), speed, alt)
+    rn = float(np.linalg.norm(r))
+    return TrimResult(s=s, c=c, residual=jnp.asarray(r), residual_norm=jnp.asarray(rn),
+                      converged=jnp.asarray(bool(np.all(np.isfinite(r)) and rn < RESIDUAL_TOL)))
 
 
-def trim_report(p: HelicopterParams, speed_ftps: float = 0.0, altitude_ft: float = 100.0) -> dict:
+def trim_report(p: HelicopterParams, speed_ftps: float = 0.0, altitude_ft: float = 100.0, status=None) -> dict:
     """JSON-able trim summary (angles in deg, power in hp, thrust in lb).
 
     Keys: speed_ftps, altitude_ft, controls_deg {theta0 (0.75 R), theta1c,
@@ -138,7 +189,7 @@ def trim_report(p: HelicopterParams, speed_ftps: float = 0.0, altitude_ft: float
     (sqrt(CT/2): the hover momentum value, a reference only at speed 0), CT, thrust_main_lb, thrust_tail_lb, power_hp, power_main_hp,
     power_tail_hp, converged, residual_norm.
     """
-    res = trim(p, speed_ftps, altitude_ft)
+    res = trim(p, speed_ftps, altitude_ft, status=status)
     s = np.asarray(res.s)
     d = {k: np.asarray(v) for k, v in truth.diagnostics(p, res.s).items()}
     deg = 180.0 / math.pi

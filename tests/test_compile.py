@@ -1,0 +1,92 @@
+"""Compiler options are requested, never imposed; drivers compile ahead and run once."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnc_jax import compile as mcompile
+from mpnc_jax import pytree
+from mpnc_jax.control.controller import Controller
+from mpnc_jax.flight import FlightSpec, fly
+from mpnc_jax.mpnc.cost import CostWeights
+from mpnc_jax.systems.base import SetpointTask
+from mpnc_jax.systems.envelope import CrashMonitor
+
+from test_flight import DoubleIntegrator
+
+BOGUS = "xla_mpnc_jax_option_that_does_not_exist"
+
+
+def test_a_rejected_option_is_dropped_and_the_program_still_runs():
+    assert BOGUS not in mcompile.accepted_options({BOGUS: True})
+    f = mcompile.jit(lambda x: 2.0 * x + 1.0, compiler_options={BOGUS: True, **mcompile.DEFAULT_COMPILER_OPTIONS})
+    np.testing.assert_allclose(np.asarray(f(jnp.arange(3.0))), [1.0, 3.0, 5.0])
+    # AOT path of the drivers too
+    exe, seconds = mcompile.aot(f, jnp.arange(4.0))
+    np.testing.assert_allclose(np.asarray(exe(jnp.arange(4.0))), [1.0, 3.0, 5.0, 7.0])
+    assert seconds > 0.0
+
+
+def test_accepted_options_are_detected_by_compiling_not_by_version():
+    # whatever this XLA says about the default option, the answer is what a compile says
+    for name, value in mcompile.DEFAULT_COMPILER_OPTIONS.items():
+        probe = jax.jit(lambda x: x + 1).lower(np.float32(0))
+        try:
+            probe.compile(compiler_options={name: value})
+            accepted = True
+        except Exception:
+            accepted = False
+        assert (name in mcompile.accepted_options()) == accepted
+    with pytest.raises(TypeError):
+        mcompile.DEFAULT_COMPILER_OPTIONS["x"] = 1   # read-only: settings are values, not a mutable global
+
+
+def test_aot_reuses_the_executable_for_the_same_shapes():
+    f = mcompile.jit(lambda x: x * 3.0)
+    _, first = mcompile.aot(f, jnp.ones(5))
+    _, again = mcompile.aot(f, jnp.zeros(5))
+    _, other = mcompile.aot(f, jnp.ones(6))
+    assert first > 0.0 and again == 0.0 and other > 0.0
+
+
+class CountingLQ(Controller):
+    """u = -K e, reporting every executed plan and act to a host callback (counts runs, not traces)."""
+
+    K: jax.Array
+    tag: int = pytree.field(pytree_node=False, default=0)
+
+    def init(self, plant, task, s0, key):
+        return jnp.zeros(())
+
+    def plan(self, plant, task, state, s, k):
+        jax.debug.callback(lambda: _COUNTS.__setitem__("plan", _COUNTS["plan"] + 1), ordered=False)
+        return state, {}
+
+    def act(self, plant, task, state, s, k):
+        jax.debug.callback(lambda: _COUNTS.__setitem__("act", _COUNTS["act"] + 1), ordered=False)
+        return -self.K @ task.tracking_error(plant.observe(s), k), state, {}
+
+
+_COUNTS = {"plan": 0, "act": 0}
+
+
+@pytest.mark.parametrize("jit_whole", [True, False])
+def test_fly_runs_each_program_once_and_times_the_compile_apart(jit_whole):
+    plant = DoubleIntegrator(a=jnp.asarray(0.0))
+    ctrl = CountingLQ(K=jnp.array([[1.0, 1.5]]), update_every=4, tag=int(jit_whole))
+    w = CostWeights.create(jnp.eye(2), jnp.eye(1), jnp.eye(1))
+    spec = FlightSpec(truth=plant, model=plant, controller=ctrl, task=SetpointTask(jnp.zeros(2)), weights=w,
+                      monitor=CrashMonitor(max_error=1e3), n_steps=10)
+    s0 = jnp.array([1.0, 0.0])
+    _COUNTS.update(plan=0, act=0)
+    res = fly(spec, s0, jit_whole=jit_whole)
+    jax.effects_barrier()
+    # 10 samples in chunks of 4: 3 plans and 12 acts (the last chunk is padded), each run once
+    assert _COUNTS == {"plan": 3, "act": 12}
+    assert res.compile_seconds > 0.0
+    _COUNTS.update(plan=0, act=0)
+    res2 = fly(spec, s0, jit_whole=jit_whole)
+    jax.effects_barrier()
+    assert _COUNTS == {"plan": 3, "act": 12}
+    assert res2.compile_seconds == 0.0          # same shapes: nothing compiled again
+    np.testing.assert_array_equal(np.asarray(res.records.s), np.asarray(res2.records.s))
