@@ -39,8 +39,9 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     assert cli.main(["fly", "--controller", "sdre", "--out", str(out), "--cache-dir", str(tmp_path / "cache")]) == 0
     cap = capsys.readouterr()
     assert "sdre" in cap.out and "cost" in cap.out
-    # status lines say what the set-up is doing, and where the compilation cache is
-    for phrase in ("compilation cache: " + str(tmp_path / "cache"), "trimming", "linearizing", "compiling"):
+    # status lines say what the set-up is doing, and where the compilation cache is (the hover
+    # trim may already be cached in this test process, so its lines are not required here)
+    for phrase in ("compilation cache: " + str(tmp_path / "cache"), "designing the hover LQ gain", "compiling"):
         assert phrase in cap.err, phrase
     res = json.loads((out / "result.json").read_text())
     for k in ("controller", "speed_ftps", "cost", "crashed", "crash_time_s", "rms_position_error_ft",
