@@ -26,7 +26,7 @@ def main(devices: int = 1) -> dict:
     ric.spectral_radius = lambda M, **_: jnp.zeros((), M.dtype)
 
     from benchmarks.flight import batch_row, single_row
-    from mpnc_jax.scenarios import helicopter_scenario
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 
     sc = helicopter_scenario(20.0)
     one = single_row(sc, None, 5)

@@ -43,7 +43,7 @@ from benchmarks._common import RowStore, peak_rss_mb, time_fn, xla_cost, xla_mem
 
 
 def _spec(sc, steps, controller="sdre"):
-    from mpnc_jax.scenarios import flight_spec, make_controller
+    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
 
     spec = flight_spec(sc, make_controller(controller, sc))
     if steps is not None:
@@ -156,7 +156,7 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = options(quick).parse_args(list(argv or []))
-    from mpnc_jax.scenarios import helicopter_scenario
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 
     sc = helicopter_scenario(20.0)
     steps_s = a.steps if a.steps is not None else "all"

@@ -37,7 +37,7 @@ def _entry(r) -> str:
 
 def sdre_row(sc, steps) -> dict:
     from mpnc_jax.flight import flight_metrics, fly
-    from mpnc_jax.scenarios import flight_spec, make_controller
+    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
 
     spec = flight_spec(sc, make_controller("sdre", sc))
     if steps is not None:

@@ -36,7 +36,7 @@ _SCALING = textwrap.dedent("""
     import jax
     jax.config.update("jax_enable_x64", True)
     from mpnc_jax.montecarlo import run_montecarlo
-    from mpnc_jax.scenarios import helicopter_scenario
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
     from mpnc_jax.sharding import batch_mesh
     B, steps = int(sys.argv[1]), int(sys.argv[2])
     sc = helicopter_scenario(20.0)
@@ -75,7 +75,7 @@ def options(quick: bool = False):
 
 def run(quick: bool = False, out=None, argv=None) -> dict:
     from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc
-    from mpnc_jax.scenarios import helicopter_scenario
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 
     o = options(quick).parse_args(list(argv or []))
     sc = helicopter_scenario(20.0)
@@ -121,7 +121,7 @@ def _memory(name, sc, steps, frozen, B):
 
     from mpnc_jax import sharding
     from mpnc_jax.montecarlo import MCSetup, flight_keys, one_flight
-    from mpnc_jax.scenarios import make_controller
+    from mpnc_jax.systems.helicopter.scenario import make_controller
     from mpnc_jax.systems.helicopter import uncertainty as unc
     from mpnc_jax.systems.helicopter.disturbed import TruthSliceController
     from mpnc_jax.systems.helicopter.wind import wind_model

@@ -50,7 +50,7 @@ _CONTROLLERS: dict = {}
 
 
 def scenario(speed: float = 20.0):
-    from mpnc_jax.scenarios import helicopter_scenario
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 
     return helicopter_scenario(speed)
 
@@ -89,7 +89,7 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
     ``while_trips`` iterations) and XLA's own (loops counted once) analysis.
     """
     from mpnc_jax.flight import advance_jit, flight_metrics, fly, init_jit, plan_jit
-    from mpnc_jax.scenarios import flight_spec, make_controller
+    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
 
     opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
                 cost_to_go=cost_to_go)

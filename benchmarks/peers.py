@@ -201,7 +201,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
     ``dlqr_failures``.
 
     Args:
-      sc: :class:`mpnc_jax.scenarios.HelicopterScenario`.
+      sc: :class:`mpnc_jax.systems.helicopter.scenario.HelicopterScenario`.
       n_steps: samples to fly (default ``sc.n_steps``).
       reference: optional mpnc_jax SDRE flight (a ``FlightResult`` or its ``records``)
         to check the trajectory against over the first ``n_compare`` samples.
@@ -219,7 +219,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
     """
     import control
 
-    from mpnc_jax.scenarios import E_MAX
+    from mpnc_jax.systems.helicopter.scenario import E_MAX
 
     n = sc.n_steps if n_steps is None else int(n_steps)
     f = _LoopFns.get(sc)
@@ -337,7 +337,7 @@ def shooting_optimizer():
 def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> dict:
     """Fly a toolkit controller with :func:`mpnc_jax.flight.fly`; metrics + timings."""
     from mpnc_jax.flight import fly, flight_metrics
-    from mpnc_jax.scenarios import flight_spec
+    from mpnc_jax.systems.helicopter.scenario import flight_spec
 
     spec = flight_spec(sc, controller).replace(n_steps=int(n_steps))
     key = jax.random.PRNGKey(0) if key is None else key
@@ -404,7 +404,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     """
     from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient, ShootingMPC
     from mpnc_jax.mpnc.optim import delta_bar_delta
-    from mpnc_jax.scenarios import HELICOPTER_DBD, helicopter_mpnc, helicopter_scenario, make_controller
+    from mpnc_jax.systems.helicopter.scenario import HELICOPTER_DBD, helicopter_mpnc, helicopter_scenario, make_controller
 
     opts = options(quick).parse_args(list(argv or []))
 

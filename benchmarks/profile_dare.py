@@ -27,7 +27,7 @@ def main(batch: int = 64) -> dict:
     from mpnc_jax.linalg import riccati as ric
     from mpnc_jax.linalg.lyapunov import _smith
     from mpnc_jax.linalg.solve import gj_solve, unrolled
-    from mpnc_jax.scenarios import flight_spec, helicopter_scenario, make_controller
+    from mpnc_jax.systems.helicopter.scenario import flight_spec, helicopter_scenario, make_controller
 
     sc = helicopter_scenario()
     p = sc.plant

@@ -1,10 +1,14 @@
 """``mpnc`` command line: trim, fly, compare, sweep, montecarlo.
 
     mpnc trim [--speed FT_S] [--altitude FT] [--json]
-    mpnc fly --controller {lq,lq-heading,sdre,mpnc} [--speed FT_S] [--out DIR] [MPNC options]
-    mpnc compare [--controllers sdre,mpnc] [--speed FT_S] [--out DIR] [MPNC options]
-    mpnc sweep [--controllers lq,lq-heading,sdre] [--speeds 6:40:2] [--out DIR]
-    mpnc montecarlo --controller C --n N [--wind LEVEL[,LEVEL]] [--uncertainty S] --out DIR [MPNC options]
+    mpnc fly --controller {lq,lq-heading,sdre,mpnc} [--system NAME] [--speed V] [--out DIR] [MPNC options]
+    mpnc compare [--controllers sdre,mpnc] [--system NAME] [--speed V] [--out DIR] [MPNC options]
+    mpnc sweep [--controllers lq,lq-heading,sdre] [--system NAME] [--speeds 6:40:2] [--out DIR]
+    mpnc montecarlo --controller C --n N [--system NAME] [--wind LEVEL[,LEVEL]] [--uncertainty S] --out DIR
+
+``--system`` (default helicopter) names a registered system (``mpnc_jax.registry``:
+the built-ins helicopter, quadrotor and cartpole, a user's entry point, or
+``module:attribute``); controllers, speeds and wind levels are the system's.
 
 All commands run in float64 (the CLI turns on ``jax_enable_x64`` at start-up).
 
@@ -106,10 +110,10 @@ def _number(text: str, what: str) -> float:
     return v
 
 
-def parse_speeds(text: str) -> list[float]:
-    """``LO:HI:STEP`` or a comma list of speeds (ft/s) -> sorted unique list, each in range."""
-    from mpnc_jax.scenarios import check_speed
-
+def parse_speeds(text: str, system) -> list[float]:
+    """``LO:HI:STEP`` or a comma list of speeds -> sorted unique list, each in the system's range."""
+    if system.speed is None:
+        raise UsageError(f"--speeds: system {system.name!r} has no target-speed parameter to sweep")
     text = str(text).strip()
     if not text:
         raise UsageError("--speeds: empty; give LO:HI:STEP or a comma list, e.g. 6:40:2 or 10,20")
@@ -131,7 +135,7 @@ def parse_speeds(text: str) -> list[float]:
         speeds = [_number(v, "--speeds") for v in items]
     for v in speeds:
         try:
-            check_speed(v)
+            system.speed.check(v)
         except ValueError as err:
             raise UsageError(f"--speeds: {err}") from None
     return sorted(set(speeds))
@@ -167,10 +171,13 @@ def _check_mpnc_options(a) -> None:
 
 
 def _check_flight_speed(a) -> None:
-    from mpnc_jax.scenarios import check_speed
-
+    sp = a.system_obj.speed
+    if sp is None:
+        if a.speed is not None:
+            raise UsageError(f"--speed: system {a.system_obj.name!r} has no target-speed parameter")
+        return
     try:
-        check_speed(a.speed)
+        a.speed = sp.check(sp.default if a.speed is None else a.speed)
     except ValueError as err:
         raise UsageError(f"--{err}") from None
 
@@ -208,9 +215,7 @@ def setup_jax(a, status: Status) -> None:
 
 
 def _scenario(a, status: Status):
-    from mpnc_jax.scenarios import helicopter_scenario
-
-    return helicopter_scenario(a.speed, status=status)
+    return a.system_obj.build(a.speed, status=status)
 
 
 def _mpnc_options(a) -> dict:
@@ -242,19 +247,19 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
     import numpy as np
 
     from mpnc_jax.flight import flight_metrics, fly
-    from mpnc_jax.scenarios import flight_spec, make_controller
+    from mpnc_jax.scenario import flight_spec, make_controller
 
     ctrl = make_controller(name, sc, **(mpnc_opts if name == "mpnc" else {}))
     spec = flight_spec(sc, ctrl)
-    chunked = name == "mpnc"
+    chunked = bool(ctrl.plans)
     key = jax.random.PRNGKey(int(mpnc_opts.get("seed", 0)))
     t0 = time.perf_counter()
     res = fly(spec, sc.s0, key, progress=(name if (chunked and progress) else False), jit_whole=not chunked,
               status=lambda msg: status(f"{name}: {msg}"))
     wall = time.perf_counter() - t0
     status(f"{name}: flown in {res.wall_seconds:.2f} s (compile {res.compile_seconds:.1f} s)")
-    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits, pos_index=(9, 10, 11))
-    m.update({"controller": name, "speed_ftps": float(sc.task.path.speed),
+    m = flight_metrics(res.records, res.final, spec)
+    m.update({"system": sc.name, "controller": name, "speed": speed_of(sc),
               "wall_seconds": wall, "run_seconds": res.wall_seconds, "compile_seconds": res.compile_seconds,
               "n_steps": sc.n_steps, "dt_s": sc.plant.dt})
     if name == "mpnc":
@@ -272,13 +277,37 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
     return res, m
 
 
-def _target_positions(sc, t):
-    """Target NED positions (len(t), 3) ft at times ``t`` (s), one vmapped call."""
-    import jax
-    import jax.numpy as jnp
+def speed_of(sc):
+    """The scenario task's target speed (None when it has none)."""
+    path = getattr(sc.task, "path", None)
+    sp = getattr(path, "speed", getattr(sc.task, "speed", None))
+    return None if sp is None else float(sp)
+
+
+def _controls_plot(sc, t, controls, path, title):
+    from mpnc_jax import plots
+
+    m = sc.model
+    plots.plot_controls(t, controls, m.u_min, m.u_max, path, names=getattr(m, "control_names", None),
+                        units=getattr(m, "control_units", ""), scale=getattr(m, "control_scale", 1.0), title=title)
+
+
+def _positions(sc, r, field="x"):
     import numpy as np
 
-    return np.asarray(jax.vmap(lambda tt: sc.task.path.target(tt)[0])(jnp.asarray(t)))
+    idx = sc.task.position_index
+    return None if idx is None else np.asarray(getattr(r, field))[:, list(idx)]
+
+
+def _path_plot(sc, paths, r, path, title):
+    import numpy as np
+
+    from mpnc_jax import plots
+
+    wp = getattr(sc.task, "waypoints", None)
+    plots.plot_path_3d(paths, _positions(sc, r, "x_des"), path, title=title,
+                       waypoints=None if wp is None else np.asarray(wp),
+                       frame=getattr(sc.task, "position_frame", "NED"), units=sc.task.position_units)
 
 
 def _save(out_dir, name, sc, res, m, status: Status):
@@ -287,22 +316,19 @@ def _save(out_dir, name, sc, res, m, status: Status):
 
     r = res.records
     t = np.asarray(r.k) * sc.plant.dt
-    tgt = _target_positions(sc, t)
     _write_json(os.path.join(out_dir, f"result_{name}.json"), m)
     np.savez_compressed(os.path.join(out_dir, f"trajectory_{name}.npz"), t=t, s=np.asarray(r.s), x=np.asarray(r.x),
                         x_des=np.asarray(r.x_des), e=np.asarray(r.e), u=np.asarray(r.u), c=np.asarray(r.c),
-                        cost=np.asarray(r.cost), scored=np.asarray(r.scored), target_pos=tgt)
+                        cost=np.asarray(r.cost), scored=np.asarray(r.scored))
     status(f"{name}: wrote result_{name}.json and trajectory_{name}.npz")
-    from mpnc_jax import plots
-
     sc_ = np.asarray(r.scored)
-    pos = np.asarray(r.x)[:, 9:12][sc_]
-    _plot_safely(status, f"path3d_{name}.png", plots.plot_path_3d, {name: pos}, tgt,
-                 os.path.join(out_dir, f"path3d_{name}.png"),
-                 title=f"{name} at {float(sc.task.path.speed):.0f} ft/s", waypoints=np.asarray(sc.task.path.waypoints))
-    _plot_safely(status, f"controls_{name}.png", plots.plot_controls, t[sc_], {name: np.asarray(r.c)[sc_]},
-                 np.rad2deg(np.asarray(sc.plant.u_limits)), os.path.join(out_dir, f"controls_{name}.png"),
-                 title=f"Commanded controls, {name}")
+    pos = _positions(sc, r)
+    sp = m.get("speed")
+    if pos is not None and pos.shape[1] == 3:
+        _plot_safely(status, f"path3d_{name}.png", _path_plot, sc, {name: pos[sc_]}, r,
+                     os.path.join(out_dir, f"path3d_{name}.png"), f"{name}" + (f" at {sp:g}" if sp else ""))
+    _plot_safely(status, f"controls_{name}.png", _controls_plot, sc, t[sc_], {name: np.asarray(r.c)[sc_]},
+                 os.path.join(out_dir, f"controls_{name}.png"), f"Commanded controls, {name}")
 
 
 def _summary_table(rows: list[dict]) -> str:
@@ -364,9 +390,11 @@ def cmd_compare(a, status: Status) -> int:
         results[n] = res
         if out:   # the side-by-side file grows with every finished flight
             _write_json(os.path.join(out, "compare.json"), rows)
-        print(f"  {n}: cost {m['cost']:.1f}, crashed {m['crashed']}, rms position error "
-              f"{m['rms_position_error_ft']:.2f} ft, {m['wall_seconds']:.1f} s", file=sys.stderr)
-    print(f"Paper test trajectory at {a.speed:g} ft/s, {sc.n_steps} samples of {sc.plant.dt} s\n")
+        err = (f", rms position error {m['rms_position_error']:.2f} {m['position_units']}"
+               if "rms_position_error" in m else "")
+        print(f"  {n}: cost {m['cost']:.1f}, crashed {m['crashed']}{err}, {m['wall_seconds']:.1f} s", file=sys.stderr)
+    sp = f" at {a.speed:g} {a.system_obj.speed.units}" if a.speed is not None else ""
+    print(f"{a.system_obj.name}: {a.system_obj.description}\nTask{sp}, {sc.n_steps} samples of {sc.plant.dt} s\n")
     print(_summary_table(rows))
     for m in rows:
         if m.get("update_latency_s"):
@@ -381,16 +409,21 @@ def cmd_compare(a, status: Status) -> int:
         from mpnc_jax import plots
 
         t = np.arange(sc.n_steps) * sc.plant.dt
-        tgt = _target_positions(sc, t)
         scored = {n: np.asarray(r.records.scored) for n, r in results.items()}
-        paths = {n: np.asarray(r.records.x)[scored[n], 9:12] for n, r in results.items()}
-        _plot_safely(status, "path3d_compare.png", plots.plot_path_3d, paths, tgt,
-                     os.path.join(out, "path3d_compare.png"), waypoints=np.asarray(sc.task.path.waypoints))
-        _plot_safely(status, "controls_compare.png", plots.plot_controls, t,
+        idx = sc.task.position_index
+        first = next(iter(results.values())).records
+        if idx is not None and len(idx) == 3:
+            paths = {n: _positions(sc, r.records)[scored[n]] for n, r in results.items()}
+            _plot_safely(status, "path3d_compare.png", _path_plot, sc, paths, first,
+                         os.path.join(out, "path3d_compare.png"), "Position in the XYZ space")
+        _plot_safely(status, "controls_compare.png", _controls_plot, sc, t,
                      {n: np.asarray(r.records.c)[scored[n]] for n, r in results.items()},
-                     np.rad2deg(np.asarray(sc.plant.u_limits)), os.path.join(out, "controls_compare.png"))
-        pe = {n: np.linalg.norm(np.asarray(r.records.e)[scored[n], 9:12], axis=1) for n, r in results.items()}
-        _plot_safely(status, "errors_compare.png", plots.plot_errors, t, pe, os.path.join(out, "errors_compare.png"))
+                     os.path.join(out, "controls_compare.png"), "Commanded controls")
+        if idx is not None:
+            pe = {n: np.linalg.norm(np.asarray(r.records.e)[scored[n]][:, list(idx)], axis=1)
+                  for n, r in results.items()}
+            _plot_safely(status, "errors_compare.png", plots.plot_errors, t, pe,
+                         os.path.join(out, "errors_compare.png"), units=sc.task.position_units)
         _write_timeline(out, status, a.argv)
         print(f"\nwrote {out}/compare.json, result_*.json, trajectory_*.npz and plots")
     return EXIT_CRASHED if crashes else EXIT_OK
@@ -398,12 +431,9 @@ def cmd_compare(a, status: Status) -> int:
 
 def cmd_trim(a, status: Status) -> int:
     setup_jax(a, status)
-    from mpnc_jax.systems.helicopter.params import HelicopterParams
-    from mpnc_jax.systems.helicopter.trim import trim_report
-
-    rep = trim_report(HelicopterParams(), a.speed, a.altitude, status=status)
+    rep = a.system_obj.trim_report(a.speed, a.altitude, status=status)
     code = EXIT_OK if rep["converged"] else EXIT_FAILED
-    if a.json:
+    if a.json or "controls_deg" not in rep:
         print(json.dumps(rep, indent=2))
         return code
     c = rep["controls_deg"]
@@ -428,12 +458,13 @@ def cmd_sweep(a, status: Status) -> int:
     setup_jax(a, status)
     from mpnc_jax.sweep import speed_sweep
 
-    table, first_fail = speed_sweep(a.controllers, a.speeds, out=out, progress=True, status=status)
+    table, first_fail = speed_sweep(a.system_obj, a.controllers, a.speeds, out=out, progress=True, status=status)
     print(table)
+    units = a.system_obj.speed.units
     for n in a.controllers:
         ff = first_fail[n]
-        print(f"{n}: first failure at {ff['speed_ftps']} ft/s ({ff['reason']})" if ff else
-              f"{n}: no failure up to {max(a.speeds):g} ft/s")
+        print(f"{n}: first failure at {ff['speed']:g} {units} ({ff['reason']})" if ff else
+              f"{n}: no failure up to {max(a.speeds):g} {units}")
     if out:
         _write_timeline(out, status, a.argv)
         print(f"\nwrote {out}/sweep.json")
@@ -442,33 +473,42 @@ def cmd_sweep(a, status: Status) -> int:
 
 def cmd_montecarlo(a, status: Status) -> int:
     out = prepare_out(a.out)
+    system = a.system_obj
     if a.wind == ["none"] and a.uncertainty == 0.0:
         print(f"mpnc montecarlo: note: no wind and no uncertainty: all {a.n} flights are identical "
               "(give --wind and/or --uncertainty for a spread)", file=sys.stderr)
     setup_jax(a, status)
     from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc, write_outputs
+    from mpnc_jax.scenario import make_controller
 
     sc = _scenario(a, status)
+    perts = {}
+    for w in a.wind:   # every perturbation is checked before anything flies
+        try:
+            perts[w] = system.perturbation(sc, w, a.uncertainty) if system.perturbation else None
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     opts = {k: v for k, v in _mpnc_options(a).items() if k != "seed"}
-    frozen = None
     if a.controller == "mpnc-frozen":
         status("training the frozen MPNC network on the nominal flight")
-        frozen = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, True, **opts)
-    meta = {"controller": a.controller, "n": a.n, "wind": a.wind, "uncertainty": a.uncertainty, "seed": a.seed,
-            "chunk": a.chunk, "steps": a.steps or sc.n_steps, "speed_ftps": a.speed,
-            "mpnc": opts if a.controller.startswith("mpnc") else None}
+        ctrl = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, True, **opts)
+    else:
+        ctrl = make_controller(a.controller, sc, **(opts if a.controller == "mpnc" else {}))
+    meta = {"system": system.name, "controller": a.controller, "n": a.n, "wind": a.wind,
+            "uncertainty": a.uncertainty, "seed": a.seed, "chunk": a.chunk, "steps": a.steps or sc.n_steps,
+            "speed": a.speed, "mpnc": opts if a.controller.startswith("mpnc") else None}
     results, files = {}, []
     for w in a.wind:
         status(f"flying {a.n} flights, wind {w}, uncertainty {a.uncertainty:g}")
-        res = run_montecarlo(a.controller, a.n, w, a.uncertainty, a.seed, a.chunk, scenario=sc, n_steps=a.steps,
-                             mpnc_options=opts, frozen=frozen, progress=True)
+        res = run_montecarlo(sc, ctrl, a.n, perts[w], a.seed, a.chunk, n_steps=a.steps, progress=True,
+                             label=f"montecarlo {a.controller} {w}")
         results[w] = res
         s = res.summary
         print(f"{a.controller} wind={w} uncertainty={a.uncertainty:g}: n={s['n']} crash rate "
               f"{100 * s['crash_rate']:.1f}% {s['crash_reasons'] or ''}; cost median {s['cost_all']['p50']:.1f} "
               f"(p5 {s['cost_all']['p5']:.1f}, p95 {s['cost_all']['p95']:.1f}); {res.wall_seconds:.1f} s")
         # every finished wind level is on disk before the next one starts
-        files = write_outputs(out, results, meta, waypoints=sc.task.path.waypoints)
+        files = write_outputs(out, results, meta, waypoints=getattr(sc.task, "waypoints", None))
     _write_timeline(out, status, a.argv)
     print("wrote " + ", ".join(files))
     return EXIT_OK
@@ -482,6 +522,14 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "else ~/.cache/mpnc_jax/jax)")
     g.add_argument("--no-cache", action="store_true", help="run without the persistent compilation cache")
     g.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+
+
+def _system_arg(p: argparse.ArgumentParser) -> None:
+    from mpnc_jax import registry
+
+    p.add_argument("--system", default="helicopter", metavar="NAME",
+                   help=f"system to fly: {', '.join(registry.names())}, or module:attribute of a user's "
+                        "mpnc_jax.registry.System")
 
 
 def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
@@ -506,37 +554,41 @@ def _out_arg(p, what: str, required: bool = False) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from mpnc_jax.montecarlo import MC_CONTROLLERS
-    from mpnc_jax.scenarios import CONTROLLERS
+    from mpnc_jax.scenario import CONTROLLERS
     from mpnc_jax.sweep import SWEEP_CONTROLLERS
-    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
 
     kw = dict(formatter_class=_Formatter, epilog=EPILOG)
     p = _Parser(prog="mpnc", description=__doc__.split("\n\n")[0], **kw)
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser, metavar="COMMAND")
 
-    t = sub.add_parser("trim", help="trim the helicopter and print controls, attitude, flapping, inflow, power",
-                       description="Newton trim of the helicopter truth model in level flight.", **kw)
+    t = sub.add_parser("trim", help="trim the system and print its trim report (helicopter: controls, attitude, "
+                       "flapping, inflow, power)", description="Trim of the system's truth model in level flight "
+                       "(systems with a trim report: the helicopter).", **kw)
+    _system_arg(t)
     t.add_argument("--speed", type=float, default=0.0, help="level forward speed in [0, 250] ft/s (0: hover)")
     t.add_argument("--altitude", type=float, default=100.0, help="altitude in [0, 20000] ft")
     t.add_argument("--json", action="store_true", help="print the report as JSON")
     _common(t)
     t.set_defaults(fn=cmd_trim)
 
-    f = sub.add_parser("fly", help="fly the paper's test trajectory with one controller",
-                       description="Fly the paper's test path with one controller; print its metrics.", **kw)
+    speed_help = "target speed along the system's path (default: the system's, 20 ft/s for the helicopter)"
+    f = sub.add_parser("fly", help="fly the system's test path with one controller",
+                       description="Fly the system's test path with one controller; print its metrics.", **kw)
+    _system_arg(f)
     f.add_argument("--controller", required=True, choices=list(CONTROLLERS),
                    help="controller: constant-gain LQ, heading-scheduled LQ, SDRE or MPNC (required)")
-    f.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    f.add_argument("--speed", type=float, default=None, help=speed_help)
     _out_arg(f, "result.json, trajectory .npz and PNG plots")
     _add_mpnc_options(f)
     _common(f)
     f.set_defaults(fn=cmd_fly)
 
     c = sub.add_parser("compare", help="fly several controllers on the test trajectory, side by side",
-                       description="Fly several controllers on the paper's test path and tabulate them.", **kw)
+                       description="Fly several controllers on the system's test path and tabulate them.", **kw)
+    _system_arg(c)
     c.add_argument("--controllers", default="sdre,mpnc",
                    help=f"comma list of controllers from {','.join(CONTROLLERS)}")
-    c.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    c.add_argument("--speed", type=float, default=None, help=speed_help)
     _out_arg(c, "compare.json, per-flight results, trajectories and plots")
     _add_mpnc_options(c)
     _common(c)
@@ -545,9 +597,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="find the target speed at which each controller first fails",
                        description="Fly each controller at many target speeds (one vmapped batch) and report "
                                    "the first failing speed.", **kw)
+    _system_arg(s)
     s.add_argument("--controllers", default="lq,lq-heading,sdre",
                    help=f"comma list of controllers from {','.join(SWEEP_CONTROLLERS)}")
-    s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, ft/s")
+    s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, in the system's speed units")
     _out_arg(s, "sweep.json")
     _common(s)
     s.set_defaults(fn=cmd_sweep)
@@ -555,15 +608,17 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("montecarlo", help="Monte-Carlo flights in wind with plant-parameter uncertainty",
                        description="Vmapped Monte-Carlo flights of one controller in Dryden turbulence with "
                                    "plant-parameter uncertainty.", **kw)
+    _system_arg(m)
     m.add_argument("--controller", required=True, choices=list(MC_CONTROLLERS),
                    help="controller (mpnc-frozen: trained once on the nominal flight, then fixed; "
                         "mpnc: retrains online) (required)")
     m.add_argument("--n", type=int, required=True, help="flights per wind level, > 0 (required)")
-    m.add_argument("--wind", default="none", help=f"turbulence level, or a comma list, from {','.join(WIND_LEVELS)}")
+    m.add_argument("--wind", default="none", help="turbulence level or a comma list of levels of the system "
+                   "(helicopter: none, light, moderate, severe)")
     m.add_argument("--uncertainty", type=float, default=0.0, help="parameter-uncertainty scale, >= 0")
     m.add_argument("--chunk", type=int, default=None, help="flights per compiled call (default: all N)")
     m.add_argument("--steps", type=int, default=None, help="samples per flight (default: the whole test path)")
-    m.add_argument("--speed", type=float, default=20.0, help="target speed along the path, ft/s")
+    m.add_argument("--speed", type=float, default=None, help=speed_help)
     _out_arg(m, "montecarlo.json/.csv and plots", required=True)
     _add_mpnc_options(m)
     _common(m)
@@ -573,14 +628,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _validate(a) -> None:
     """All argument checks; raises UsageError. Runs before any JAX work."""
-    from mpnc_jax.scenarios import CONTROLLERS
+    from mpnc_jax import registry
     from mpnc_jax.sweep import SWEEP_CONTROLLERS
-    from mpnc_jax.systems.helicopter.trim import check_trim_point
-    from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
 
+    try:
+        a.system_obj = system = registry.get(a.system)
+    except ValueError as err:
+        raise UsageError(f"--system: {err}") from None
     if a.cmd == "trim":
+        if system.trim_report is None:
+            raise UsageError(f"--system {system.name}: has no trim report")
         try:
-            check_trim_point(a.speed, a.altitude)
+            if system.trim_check is not None:
+                system.trim_check(a.speed, a.altitude)
         except ValueError as err:
             raise UsageError(str(err).replace("trim speed", "--speed").replace("trim altitude", "--altitude")) from None
         return
@@ -588,19 +648,24 @@ def _validate(a) -> None:
         _check_mpnc_options(a)
     if a.cmd in ("fly", "compare", "montecarlo"):
         _check_flight_speed(a)
+    if a.cmd in ("fly", "montecarlo") and a.controller not in (*system.controllers, "mpnc-frozen"):
+        raise UsageError(f"--controller {a.controller}: system {system.name} offers {', '.join(system.controllers)}")
     if a.cmd == "compare":
-        a.controllers = _names(a.controllers, list(CONTROLLERS), "--controllers")
+        a.controllers = _names(a.controllers, list(system.controllers), "--controllers")
     if a.cmd == "sweep":
-        a.controllers = _names(a.controllers, list(SWEEP_CONTROLLERS), "--controllers")
-        a.speeds = parse_speeds(a.speeds)
+        a.controllers = _names(a.controllers, [c for c in SWEEP_CONTROLLERS if c in system.controllers],
+                               "--controllers")
+        a.speeds = parse_speeds(a.speeds, system)
     if a.cmd == "montecarlo":
-        a.wind = _names(a.wind, list(WIND_LEVELS), "--wind")
+        a.wind = _names(a.wind, list(system.wind_levels), "--wind")
         if a.n <= 0:
             raise UsageError(f"--n must be positive, got {a.n}")
         if a.chunk is not None and not (1 <= a.chunk <= a.n):
             raise UsageError(f"--chunk must lie in [1, N={a.n}], got {a.chunk}")
         if not math.isfinite(a.uncertainty) or a.uncertainty < 0:
             raise UsageError(f"--uncertainty must be finite and >= 0, got {a.uncertainty}")
+        if a.uncertainty > 0 and system.perturbation is None:
+            raise UsageError(f"--uncertainty: system {system.name} has no perturbation model")
         if a.steps is not None and a.steps < 1:
             raise UsageError(f"--steps must be >= 1, got {a.steps}")
 

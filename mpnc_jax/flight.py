@@ -30,14 +30,17 @@ import numpy as np
 
 from mpnc_jax import pytree
 from mpnc_jax.compile import aot, jit
+from mpnc_jax.control.controller import Observation, observe
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
 from mpnc_jax.progress import Progress
 
 class FlightState(NamedTuple):
-    """Carried through the flight: truth state, controller state, crash bookkeeping."""
+    """Carried through the flight: truth state, the controller's observation of it,
+    controller state, crash bookkeeping."""
 
     s: jax.Array
+    obs: Observation  # what the controller knows at the current sample (computed once)
     cstate: Any
     code: jax.Array  # int32 crash code, 0 while alive
     crash_step: jax.Array  # int32 sample index of the crash, -1 while alive
@@ -59,7 +62,14 @@ class StepRecord(NamedTuple):
 
 
 class FlightSpec(pytree.PyTreeNode):
-    """What to fly: truth plant, controller (with its model plant), task, weights, monitor."""
+    """What to fly: truth plant, controller (with its model plant), task, weights, monitor.
+
+    Construction checks that the pieces fit (``ValueError`` naming the mismatch):
+    ``truth.measure`` maps a ``(truth.n_state,)`` state to the model's
+    ``(model.n_state,)``, ``model.observe`` gives ``(model.n_x,)``, the task's
+    desired state and the weights have that size, and the controller's control
+    deviation has ``model.n_u`` components.
+    """
 
     truth: Any
     model: Any
@@ -69,47 +79,85 @@ class FlightSpec(pytree.PyTreeNode):
     monitor: CrashMonitor
     n_steps: int = pytree.field(pytree_node=False)
 
+    def __post_init__(self):
+        check_spec(self)
+
     @property
     def n_chunks(self) -> int:
         u = self.controller.update_every
         return -(-self.n_steps // u)
 
 
+def _shape_of(fn, *args):
+    return jax.eval_shape(fn, *args).shape
+
+
+def check_spec(spec: FlightSpec) -> None:
+    """Shape contract of a :class:`FlightSpec` (abstract evaluation: nothing is computed)."""
+    if not isinstance(spec.n_steps, (int, np.integer)) or spec.n_steps < 1:
+        raise ValueError(f"FlightSpec: n_steps must be an integer >= 1, got {spec.n_steps!r}")
+    t, m = spec.truth, spec.model
+    if isinstance(t, jax.ShapeDtypeStruct) or not hasattr(t, "n_state"):
+        return   # a placeholder during pytree manipulation
+    f = jnp.result_type(float)
+    s = jax.ShapeDtypeStruct((t.n_state,), f)
+    got = _shape_of(t.measure, s)
+    if got != (m.n_state,):
+        raise ValueError(f"FlightSpec: the truth plant {type(t).__name__} measures a state of shape {got} from its "
+                         f"({t.n_state},) truth state, but the controller's model {type(m).__name__} has "
+                         f"n_state = {m.n_state}: give the truth plant a measure(s) that returns the model state")
+    x = _shape_of(m.observe, jax.ShapeDtypeStruct((m.n_state,), f))
+    if x != (m.n_x,):
+        raise ValueError(f"FlightSpec: {type(m).__name__}.observe returns shape {x}, expected (n_x,) = ({m.n_x},)")
+    xs = jax.ShapeDtypeStruct((m.n_x,), f)
+    xd = _shape_of(lambda x: spec.task.desired(x, jnp.int32(0)), xs)
+    if xd != (m.n_x,):
+        raise ValueError(f"FlightSpec: {type(spec.task).__name__}.desired returns shape {xd}, expected ({m.n_x},)")
+    if spec.weights.Q.shape != (m.n_x, m.n_x) or spec.weights.R.shape != (m.n_u, m.n_u):
+        raise ValueError(f"FlightSpec: weights Q {spec.weights.Q.shape} / R {spec.weights.R.shape} do not match "
+                         f"n_x = {m.n_x}, n_u = {m.n_u}")
+    if np.shape(m.u_trim) != (m.n_u,):
+        raise ValueError(f"FlightSpec: model u_trim has shape {np.shape(m.u_trim)}, expected ({m.n_u},)")
+
+
 def init_flight(spec: FlightSpec, s0, key) -> FlightState:
-    cstate = spec.controller.init(spec.model, spec.task, s0, key)
-    return FlightState(s0, cstate, jnp.int32(0), jnp.int32(-1))
+    obs = observe(spec.model, spec.task, spec.truth.measure(s0), jnp.int32(0))
+    cstate = spec.controller.init(spec.model, spec.task, obs.m, key)
+    return FlightState(s0, obs, cstate, jnp.int32(0), jnp.int32(-1))
 
 
 def plan_chunk(spec: FlightSpec, fs: FlightState, j):
     """Controller update at the start of chunk ``j`` (sample ``j * update_every``)."""
     k0 = jnp.asarray(j, jnp.int32) * spec.controller.update_every
-    cstate, pinfo = spec.controller.plan(spec.model, spec.task, fs.cstate, fs.s, k0)
+    cstate, pinfo = spec.controller.plan(spec.model, spec.task, fs.cstate, fs.obs, k0)
     return fs._replace(cstate=cstate), pinfo
 
 
 def advance_chunk(spec: FlightSpec, fs: FlightState, j):
-    """Act and step the truth plant for the ``update_every`` samples of chunk ``j``."""
+    """Act and step the truth plant for the ``update_every`` samples of chunk ``j``.
+
+    Per sample the truth state is measured and observed once: the observation made
+    after a step serves the crash monitor and the next sample's controller.
+    """
     U = spec.controller.update_every
 
     def one(fs: FlightState, i):
         k = jnp.asarray(j, jnp.int32) * U + i
-        x = spec.truth.observe(fs.s)
-        x_des = spec.task.desired(x, k)
-        e = spec.task.error(x, x_des)
-        u, cstate, ainfo = spec.controller.act(spec.model, spec.task, fs.cstate, fs.s, k)
+        obs = fs.obs
+        u, cstate, ainfo = spec.controller.act(spec.model, spec.task, fs.cstate, obs, k)
         alive = fs.code == 0
         inside = k < spec.n_steps
         scored = alive & inside
         s_next = spec.truth.step(fs.s, u)
         s_next = jnp.where(scored, s_next, fs.s)
-        x_next = spec.truth.observe(s_next)
-        e_next = spec.task.tracking_error(x_next, k + 1)
-        new_code = jnp.where(scored, spec.monitor.check(s_next, x_next, e_next), 0)
+        obs_next = observe(spec.model, spec.task, spec.truth.measure(s_next), k + 1)
+        new_code = jnp.where(scored, spec.monitor.check(s_next, obs_next.x, obs_next.e), 0)
         crashed_now = (fs.code == 0) & (new_code != 0)
-        cost = jnp.where(scored, stage_cost(spec.model, spec.weights, e, u), 0.0)
-        rec = StepRecord(k, fs.s, x, x_des, e, u, spec.truth.commanded(u), cost, scored, ainfo)
+        cost = jnp.where(scored, stage_cost(spec.model, spec.weights, obs.e, u), 0.0)
+        rec = StepRecord(k, fs.s, obs.x, obs.x_des, obs.e, u, spec.model.commanded(u), cost, scored, ainfo)
         fs = FlightState(
             s_next,
+            obs_next,
             cstate,
             jnp.where(fs.code == 0, new_code, fs.code).astype(jnp.int32),
             jnp.where(crashed_now, k + 1, fs.crash_step).astype(jnp.int32),
@@ -241,51 +289,64 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, comp_s)
 
 
-def crash_summary(final: FlightState, dt: float) -> dict:
+def crash_summary(final: FlightState, dt: float, reasons=None) -> dict:
+    """``crashed``, ``crash_code``, ``crash_reason`` (from ``reasons``, default
+    :data:`CRASH_REASONS`), ``crash_time_s`` of a finished flight (eager)."""
+    reasons = CRASH_REASONS if reasons is None else reasons
     code = int(final.code)
     return {
         "crashed": code != 0,
         "crash_code": code,
-        "crash_reason": CRASH_REASONS[code] if code else None,
+        "crash_reason": (reasons[code] if code < len(reasons) else f"code {code}") if code else None,
         "crash_time_s": float(final.crash_step) * dt if code else None,
     }
 
 
-def flight_metrics(records: StepRecord, final: FlightState, dt: float, u_limits=None, *, pos_index=(9, 10, 11)) -> dict:
-    """Scalar summary of a flight (numpy floats; JSON-able).
+def metrics(records: StepRecord, final: FlightState, dt: float, model, task) -> dict:
+    """Per-flight metrics as arrays: pure, jittable and vmappable (one definition for
+    in-graph batches and :func:`flight_metrics`).
 
     * ``cost``: accumulated eq. 3 stage cost over the scored samples;
-    * ``rms_position_error_ft`` / ``max_position_error_ft``: norm of the error's
-      position components ``pos_index`` over the scored samples. The default
-      (9, 10, 11) is the helicopter's x y z (ft); other plants pass their own
-      indices, or None for the whole error vector (the keys keep the helicopter's
-      names, the values are in the error's units);
-    * ``control_effort``: ``sum_k ||u_k||^2 dt`` (rad^2 s), ``u`` the deviation
-      from trim, over the scored samples;
-    * ``saturation_fraction`` (when ``u_limits (n_u,)`` is given): share of scored
-      samples with any commanded control at its limit;
-    * crash fields from :func:`crash_summary`; ``scored_steps``, ``flight_time_s``.
+    * ``rms_position_error`` / ``max_position_error`` (only when the task declares
+      ``position_index``): norm of those error components over the scored samples,
+      in the task's ``position_units``; NaN when no sample was scored;
+    * ``control_effort``: ``sum_k ||u_k||^2 dt`` over the scored samples, ``u`` the
+      deviation from trim (control units squared times s);
+    * ``saturation_fraction`` / ``saturation_time_s``: share and time of scored
+      samples with any commanded control at its lower or upper limit
+      (``model.u_min`` / ``model.u_max``, within 1e-9 of the box's span);
+    * ``crash_code``, ``crash_step``, ``scored_steps``.
     """
-    scored = np.asarray(records.scored)
-    e = np.asarray(records.e)
-    if pos_index is not None:
-        if max(pos_index) >= e.shape[1]:
-            raise ValueError(f"pos_index {tuple(pos_index)} out of range for a tracking error of {e.shape[1]} "
-                             "components: pass pos_index=(...) for this plant, or None for the whole error")
-        e = e[:, list(pos_index)]
-    pe = np.sqrt(np.sum(e**2, axis=1))[scored]
-    u = np.asarray(records.u)[scored]
-    out = {
-        "cost": float(np.sum(np.asarray(records.cost))),
-        "rms_position_error_ft": float(np.sqrt(np.mean(pe**2))) if pe.size else float("nan"),
-        "max_position_error_ft": float(np.max(pe)) if pe.size else float("nan"),
-        "control_effort": float(np.sum(u**2) * dt),
-        "scored_steps": int(scored.sum()),
-        "flight_time_s": float(scored.sum() * dt),
-    }
-    if u_limits is not None:
-        c = np.abs(np.asarray(records.c))[scored]
-        at_limit = np.any(c >= np.asarray(u_limits) * (1.0 - 1e-9), axis=1)
-        out["saturation_fraction"] = float(at_limit.mean()) if at_limit.size else 0.0
-    out.update(crash_summary(final, dt))
+    scored = records.scored
+    n = jnp.sum(scored)
+    out = {"cost": jnp.sum(records.cost)}
+    if task.position_index is not None:
+        pe = jnp.sqrt(jnp.sum(records.e[:, jnp.asarray(task.position_index)] ** 2, axis=1))
+        pe = jnp.where(scored, pe, 0.0)
+        out["rms_position_error"] = jnp.where(n > 0, jnp.sqrt(jnp.sum(pe ** 2) / jnp.maximum(n, 1)), jnp.nan)
+        out["max_position_error"] = jnp.where(n > 0, jnp.max(pe), jnp.nan)
+    out["control_effort"] = jnp.sum(jnp.where(scored[:, None], records.u, 0.0) ** 2) * dt
+    lo, hi = jnp.asarray(model.u_min), jnp.asarray(model.u_max)
+    tol = 1e-9 * (hi - lo)
+    at_limit = jnp.any((records.c >= hi - tol) | (records.c <= lo + tol), axis=1) & scored
+    out["saturation_fraction"] = jnp.sum(at_limit) / jnp.maximum(n, 1)
+    out["saturation_time_s"] = jnp.sum(at_limit) * dt
+    out["crash_code"] = final.code
+    out["crash_step"] = final.crash_step
+    out["scored_steps"] = n.astype(jnp.int32)
+    return out
+
+
+def flight_metrics(records: StepRecord, final: FlightState, spec: FlightSpec) -> dict:
+    """Scalar summary of one flight (Python numbers; JSON-able): :func:`metrics` plus
+    ``flight_time_s``, ``position_units`` and the crash fields of :func:`crash_summary`
+    (reasons from ``spec.monitor.reasons``)."""
+    dt = float(spec.model.dt)
+    m = jax.device_get(metrics(records, final, dt, spec.model, spec.task))
+    out = {k: (int(v) if k in ("crash_code", "crash_step", "scored_steps") else float(v)) for k, v in m.items()}
+    out["flight_time_s"] = out["scored_steps"] * dt
+    if spec.task.position_index is not None:
+        out["position_units"] = spec.task.position_units
+    del out["crash_code"], out["crash_step"]
+    out.update(crash_summary(final, dt, getattr(spec.monitor, "reasons", None)))
     return out

@@ -1,33 +1,28 @@
-"""Monte-Carlo flights: a vmapped, sharded batch of disturbed closed-loop flights.
+"""Monte-Carlo flights: a vmapped, sharded batch of perturbed closed-loop flights, any plant.
 
 Flight ``i`` of a run is a pure function of ``fold_in(PRNGKey(seed), i)`` (so it
-does not depend on ``n``, the chunk size or the device count). Its key draws
+does not depend on ``n``, the chunk size or the device count). A
+:class:`Perturbation` turns that key into the flight's truth plant and initial
+truth state (the helicopter's draws parameter uncertainty and Dryden turbulence,
+``mpnc_jax.systems.helicopter.disturbed.HelicopterPerturbation``); the controller's
+model is the scenario's nominal one (it knows none of it). Every flight is scored
+by :func:`mpnc_jax.flight.metrics` inside the compiled program (a batch returns
+scalars, not trajectories), the same definitions as
+:func:`mpnc_jax.flight.flight_metrics`. A flight that goes non-finite or leaves the
+envelope is recorded as crashed with its code and reason (the scenario monitor's),
+never dropped.
 
-* a parameter perturbation (:mod:`mpnc_jax.systems.helicopter.uncertainty`) at
-  the run's ``uncertainty`` scale, applied to the truth plant only;
-* the turbulence key and the stationary initial Dryden filter state
-  (:mod:`mpnc_jax.systems.helicopter.wind`);
-
-and the truth plant is a :class:`DisturbedHelicopter`; the controller's design
-model is the nominal hover plant (it knows neither). Every flight starts in the
-nominal hover trim at the path start, flies the paper's test path and is scored
-like :func:`mpnc_jax.flight.flight_metrics` (the reductions run inside the
-compiled program so a batch returns scalars, not trajectories). A flight that
-goes non-finite or leaves the envelope is recorded as crashed with its code and
-reason (the crash monitor's), never dropped.
-
-Controllers (``MC_CONTROLLERS``): ``lq``, ``lq-heading``, ``sdre``; ``mpnc``
-(online retraining as in the paper: expensive, use a small ``n``);
-``mpnc-frozen``: MPNC weights trained by one *nominal* MPNC flight (no wind, no
-perturbation) and then frozen: act-only, eq. 5 with those weights.
+Controllers are objects (any :class:`~mpnc_jax.control.controller.Controller`); the
+CLI turns names into them. :class:`FrozenMPNCController` acts with MPNC weights
+trained once on the nominal flight (:func:`train_frozen_mpnc`).
 
 Batches run in chunks of ``chunk`` flights (one compiled program, a Python loop
 over chunks: bounded memory), each chunk sharded over the mesh's devices
-(:mod:`mpnc_jax.sharding`; see there for multi-host launch).
+(:mod:`mpnc_jax.sharding`).
 """
 from __future__ import annotations
 
-import math
+import abc
 import time
 from typing import Any, NamedTuple
 
@@ -37,19 +32,48 @@ import numpy as np
 
 from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
-from mpnc_jax.flight import FlightSpec, fly, fly_scan
+from mpnc_jax.flight import FlightSpec, fly, fly_scan, metrics
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.progress import Progress
 from mpnc_jax.sharding import batch_map
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
-from mpnc_jax.systems.helicopter import uncertainty as unc
-from mpnc_jax.systems.helicopter.disturbed import DisturbedHelicopter, TruthSliceController
-from mpnc_jax.systems.helicopter.plant import HelicopterPlant
-from mpnc_jax.systems.helicopter.wind import WIND_LEVELS, WindModel, wind_model
 
+#: Controller names the CLI offers for Monte Carlo (``mpnc-frozen``: trained on the
+#: nominal flight, then act-only).
 MC_CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc-frozen", "mpnc")
-METRICS = ("crash_code", "crash_step", "cost", "rms_position_error_ft", "max_position_error_ft",
-           "control_effort", "saturation_time_s", "scored_steps")
+INT_METRICS = ("crash_code", "crash_step", "scored_steps")
+
+
+class Perturbation(pytree.PyTreeNode, abc.ABC):
+    """Draws one flight's truth plant and initial truth state from its key (pure; vmapped).
+
+    ``sample(model, s0, key) -> (truth, s0_truth, info)``: ``info`` a dict of scalar
+    arrays recorded per flight (e.g. the parameter multipliers). ``identical`` is True
+    when every flight would be the same (nothing is drawn).
+    """
+
+    @abc.abstractmethod
+    def sample(self, model, s0, key): ...
+
+    @property
+    def identical(self) -> bool:
+        return False
+
+    def describe(self) -> dict:
+        return {}
+
+
+class NoPerturbation(Perturbation):
+    """Every flight is the nominal one: the scenario's truth plant and initial state."""
+
+    truth: Any
+
+    def sample(self, model, s0, key):
+        return self.truth, s0, {}
+
+    @property
+    def identical(self) -> bool:
+        return True
 
 
 class FrozenMPNCController(Controller):
@@ -58,64 +82,39 @@ class FrozenMPNCController(Controller):
     mpnc: Any
     state: Any
 
-    def init(self, plant, task, s0, key):
+    def init(self, model, task, m0, key):
         return self.state
 
-    def act(self, plant, task, state, s, k):
-        return self.mpnc.act(plant, task, state, s, k)
+    def act(self, model, task, state, obs, k):
+        return self.mpnc.act(model, task, state, obs, k)
 
 
 class MCSetup(pytree.PyTreeNode):
     """Everything a flight shares with the rest of its batch (replicated on every device)."""
 
-    plant: HelicopterPlant
+    model: Any
     controller: Any
     task: Any
     weights: CostWeights
     monitor: CrashMonitor
-    wind: WindModel
-    scale: jax.Array
-    sigma: unc.Perturbation
+    perturbation: Perturbation
     s0: jax.Array
     ctrl_key: jax.Array
     n_steps: int = pytree.field(pytree_node=False)
     path_every: int = pytree.field(pytree_node=False, default=5)
-    truncate: float = pytree.field(pytree_node=False, default=2.0)
-
-
-def summarize(recs, final, dt: float, u_limits) -> dict:
-    """In-graph per-flight metrics (same definitions as :func:`mpnc_jax.flight.flight_metrics`).
-
-    ``saturation_time_s``: scored time with any commanded control at its limit.
-    ``rms``/``max_position_error_ft`` are NaN when no sample was scored.
-    """
-    scored = recs.scored
-    n = jnp.sum(scored)
-    pe = jnp.sqrt(jnp.sum(recs.e[:, 9:12] ** 2, axis=1))
-    pe = jnp.where(scored, pe, 0.0)
-    rms = jnp.where(n > 0, jnp.sqrt(jnp.sum(pe**2) / jnp.maximum(n, 1)), jnp.nan)
-    mx = jnp.where(n > 0, jnp.max(pe), jnp.nan)
-    effort = jnp.sum(jnp.where(scored[:, None], recs.u, 0.0) ** 2) * dt
-    at_limit = jnp.any(jnp.abs(recs.c) >= (u_limits * (1.0 - 1e-9))[None, :], axis=1) & scored
-    return {"crash_code": final.code, "crash_step": final.crash_step, "cost": jnp.sum(recs.cost),
-            "rms_position_error_ft": rms, "max_position_error_ft": mx, "control_effort": effort,
-            "saturation_time_s": jnp.sum(at_limit) * dt, "scored_steps": n.astype(jnp.int32)}
 
 
 def one_flight(setup: MCSetup, key: jax.Array) -> dict:
-    """One disturbed flight from its key: metrics, perturbation and the decimated NED path."""
-    k_pert, k_turb, k_init = jax.random.split(key, 3)
-    pert = unc.sample(k_pert, setup.scale, setup.sigma, setup.truncate)
-    params = unc.apply(setup.plant.params, pert)
-    truth = DisturbedHelicopter(nominal=setup.plant, params=params, wind=setup.wind, key=k_turb)
-    s0 = truth.initial_state(setup.s0, k_init)
-    spec = FlightSpec(truth=truth, model=setup.plant, controller=setup.controller, task=setup.task,
+    """One perturbed flight from its key: metrics, the perturbation's info and the decimated path."""
+    truth, s0, info = setup.perturbation.sample(setup.model, setup.s0, key)
+    spec = FlightSpec(truth=truth, model=setup.model, controller=setup.controller, task=setup.task,
                       weights=setup.weights, monitor=setup.monitor, n_steps=setup.n_steps)
     recs, _, final = fly_scan(spec, s0, setup.ctrl_key)
-    out = summarize(recs, final, setup.plant.dt, setup.plant.u_limits)
-    path = jnp.where(recs.scored[:, None], recs.x[:, 9:12], jnp.nan)[:: setup.path_every]
-    out["path_ned_ft"] = path
-    out["perturbation"] = pert
+    out = metrics(recs, final, setup.model.dt, setup.model, setup.task)
+    idx = setup.task.position_index
+    if idx is not None:
+        out["path"] = jnp.where(recs.scored[:, None], recs.x[:, jnp.asarray(idx)], jnp.nan)[:: setup.path_every]
+    out["info"] = info
     return out
 
 
@@ -125,37 +124,19 @@ def flight_keys(seed: int, start: int, stop: int) -> np.ndarray:
     return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, stop, dtype=jnp.uint32)))
 
 
-def _check_inputs(controller_name, n, wind, uncertainty_scale, chunk):
-    if controller_name not in MC_CONTROLLERS:
-        raise ValueError(f"unknown controller {controller_name!r}; choose from {', '.join(MC_CONTROLLERS)}")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk <= 0):
-        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    if chunk is not None and chunk > n:
-        raise ValueError(f"chunk ({chunk}) must not exceed n ({n})")
-    if not isinstance(wind, WindModel) and wind not in WIND_LEVELS:
-        raise ValueError(f"unknown wind level {wind!r}; choose from {', '.join(WIND_LEVELS)}")
-    if not isinstance(uncertainty_scale, (int, float, np.floating, np.integer)) or not math.isfinite(uncertainty_scale):
-        raise ValueError(f"uncertainty scale must be a finite number, got {uncertainty_scale!r}")
-    unc.check_scale(float(uncertainty_scale))
-
-
 def train_frozen_mpnc(sc, n_steps: int, seed: int = 0, progress: bool = False, **mpnc_options) -> FrozenMPNCController:
-    """One nominal MPNC flight (no wind, nominal plant) -> an act-only controller with its final weights."""
-    from mpnc_jax.scenarios import make_controller
+    """One nominal MPNC flight of scenario ``sc`` -> an act-only controller with its final weights."""
+    from mpnc_jax.scenario import flight_spec, make_controller
 
     ctrl = make_controller("mpnc", sc, **mpnc_options)
-    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=ctrl, task=sc.task, weights=sc.weights,
-                      monitor=sc.monitor, n_steps=int(n_steps))
-    res = fly(spec, sc.s0, jax.random.PRNGKey(int(seed)), progress="mpnc (nominal training)" if progress else False,
-              jit_whole=False)
+    res = fly(flight_spec(sc, ctrl, int(n_steps)), sc.s0, jax.random.PRNGKey(int(seed)),
+              progress="mpnc (nominal training)" if progress else False, jit_whole=False)
     return FrozenMPNCController(mpnc=ctrl, state=res.final.cstate)
 
 
 class MonteCarloResult(NamedTuple):
-    rows: list  # per flight: dict of metrics, crash reason, perturbation
-    paths: np.ndarray  # (n, T', 3) NED positions, ft, every path_every samples (NaN after a crash)
+    rows: list  # per flight: dict of metrics, crash reason, perturbation info
+    paths: np.ndarray | None  # (n, T', P) task positions every path_every samples (NaN after a crash)
     summary: dict
     wall_seconds: float
 
@@ -164,60 +145,56 @@ def summary_stats(rows: list) -> dict:
     """Crash rate and cost / error distribution over a list of per-flight rows."""
     crashed = np.asarray([r["crashed"] for r in rows])
     cost = np.asarray([r["cost"] for r in rows])
-    err = np.asarray([r["rms_position_error_ft"] for r in rows])
     ok = ~crashed
     pct = lambda a: {f"p{q}": float(np.percentile(a, q)) for q in (5, 50, 95)} if a.size else {}  # noqa: E731
     reasons = {}
     for r in rows:
         if r["crashed"]:
             reasons[r["crash_reason"]] = reasons.get(r["crash_reason"], 0) + 1
-    return {"n": len(rows), "crash_rate": float(crashed.mean()), "crash_reasons": reasons,
-            "cost_all": {"mean": float(np.mean(cost)), **pct(cost)},
-            "cost_survivors": {"mean": float(np.mean(cost[ok])) if ok.any() else float("nan"), **pct(cost[ok])},
-            "rms_position_error_ft_survivors": pct(err[ok])}
+    out = {"n": len(rows), "crash_rate": float(crashed.mean()), "crash_reasons": reasons,
+           "cost_all": {"mean": float(np.mean(cost)), **pct(cost)},
+           "cost_survivors": {"mean": float(np.mean(cost[ok])) if ok.any() else float("nan"), **pct(cost[ok])}}
+    if rows and "rms_position_error" in rows[0]:
+        err = np.asarray([r["rms_position_error"] for r in rows])
+        out["rms_position_error_survivors"] = pct(err[ok])
+    return out
 
 
-def run_montecarlo(controller_name: str, n: int, wind="none", uncertainty: float = 0.0, seed: int = 0,
-                   chunk: int | None = None, mesh=None, *, scenario=None, speed: float = 20.0,
-                   n_steps: int | None = None, mpnc_options: dict | None = None, frozen=None,
-                   progress: bool = False, path_every: int = 5) -> MonteCarloResult:
-    """Fly ``n`` disturbed flights of ``controller_name`` and return per-flight metrics.
+def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = None, seed: int = 0,
+                   chunk: int | None = None, mesh=None, *, n_steps: int | None = None, progress: bool = False,
+                   path_every: int = 5, label: str = "montecarlo") -> MonteCarloResult:
+    """Fly ``n`` perturbed flights of ``controller`` on scenario ``sc``; per-flight metrics.
 
     Args:
-      controller_name: one of ``MC_CONTROLLERS``.
-      n: number of flights (> 0).  wind: a level in ``WIND_LEVELS`` or a :class:`WindModel`.
-      uncertainty: parameter-uncertainty scale (0 = nominal truth parameters).
+      sc: a :class:`mpnc_jax.scenario.Scenario` (any plant).
+      controller: a controller object (e.g. ``mpnc_jax.scenario.make_controller(name, sc)``
+        or :func:`train_frozen_mpnc`).
+      n: number of flights (> 0). perturbation: a :class:`Perturbation` (default: none,
+        every flight the nominal one).
       seed: run seed (flight ``i`` uses ``fold_in(PRNGKey(seed), i)``; also the controller's
         init key, e.g. the MPNC network initialization, shared by all flights).
       chunk: flights per compiled call (default: all ``n``); ``1 <= chunk <= n``.
       mesh: ``jax.sharding.Mesh`` with axis ``"batch"`` (default: all devices).
-      scenario: a :class:`mpnc_jax.scenarios.HelicopterScenario` (default: ``helicopter_scenario(speed)``).
-      n_steps: samples per flight (default: the whole test path).
-      mpnc_options: options of :func:`mpnc_jax.scenarios.helicopter_mpnc` (mpnc, mpnc-frozen).
-      frozen: a trained :class:`FrozenMPNCController` to reuse (mpnc-frozen; default: train one).
+      n_steps: samples per flight (default: the scenario's).
     """
-    _check_inputs(controller_name, n, wind, uncertainty, chunk)
-    from mpnc_jax.scenarios import helicopter_scenario, make_controller
-
-    sc = helicopter_scenario(speed) if scenario is None else scenario
-    unc.check_servo_integrable(sc.plant.params, float(uncertainty))
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk <= 0):
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    if chunk is not None and chunk > n:
+        raise ValueError(f"chunk ({chunk}) must not exceed n ({n})")
+    if not isinstance(controller, Controller):
+        raise ValueError(f"controller must be a Controller object, got {type(controller).__name__} "
+                         "(turn names into controllers with mpnc_jax.scenario.make_controller)")
+    perturbation = NoPerturbation(truth=sc.truth) if perturbation is None else perturbation
     n_steps = sc.n_steps if n_steps is None else int(n_steps)
     if n_steps <= 0:
         raise ValueError(f"n_steps must be positive, got {n_steps}")
-    mpnc_options = dict(mpnc_options or {})
-    if controller_name == "mpnc-frozen":
-        ctrl = frozen if frozen is not None else train_frozen_mpnc(sc, n_steps, seed, progress, **mpnc_options)
-    elif controller_name == "mpnc":
-        ctrl = make_controller("mpnc", sc, **mpnc_options)
-    else:
-        ctrl = make_controller(controller_name, sc)
-    wm = wind if isinstance(wind, WindModel) else wind_model(wind, altitude_ft=-float(sc.s0[11]),
-                                                             airspeed_ftps=float(sc.task.path.speed), dt=sc.plant.dt)
-    setup = MCSetup(plant=sc.plant, controller=TruthSliceController.wrap(ctrl), task=sc.task, weights=sc.weights,
-                    monitor=sc.monitor, wind=wm, scale=jnp.asarray(float(uncertainty)), sigma=unc.SIGMA,
-                    s0=sc.s0, ctrl_key=jax.random.PRNGKey(int(seed)), n_steps=n_steps, path_every=int(path_every))
+    setup = MCSetup(model=sc.model, controller=controller, task=sc.task, weights=sc.weights, monitor=sc.monitor,
+                    perturbation=perturbation, s0=sc.s0, ctrl_key=jax.random.PRNGKey(int(seed)), n_steps=n_steps,
+                    path_every=int(path_every))
     M = n if chunk is None else int(chunk)
-    bar = Progress(-(-n // M), desc=f"montecarlo {controller_name}", enabled=progress)
+    bar = Progress(-(-n // M), desc=label, enabled=progress)
     outs = []
     t0 = time.perf_counter()
     for start in range(0, n, M):
@@ -228,23 +205,24 @@ def run_montecarlo(controller_name: str, n: int, wind="none", uncertainty: float
     bar.close()
     wall = time.perf_counter() - t0
     cat = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *outs)
-    dt = float(sc.plant.dt)
+    dt = float(sc.model.dt)
+    reasons = getattr(sc.monitor, "reasons", CRASH_REASONS)
+    described = perturbation.describe()
+    scalar_keys = [k for k in cat if k not in ("path", "info")]
     rows = []
     for i in range(n):
         code = int(cat["crash_code"][i])
-        r = {"flight": i, "controller": controller_name, "wind": wind if isinstance(wind, str) else "custom",
-             "uncertainty": float(uncertainty), "seed": int(seed)}
-        for m in METRICS:
+        r = {"flight": i, **described, "seed": int(seed)}
+        for m in scalar_keys:
             v = cat[m][i]
-            r[m] = int(v) if m in ("crash_code", "crash_step", "scored_steps") else float(v)
+            r[m] = int(v) if m in INT_METRICS else float(v)
         r["crashed"] = code != 0
-        r["crash_reason"] = CRASH_REASONS[code] if code else None
+        r["crash_reason"] = (reasons[code] if code < len(reasons) else f"code {code}") if code else None
         r["crash_time_s"] = r["crash_step"] * dt if code else None
-        for f in unc.MULTIPLIERS + unc.OFFSETS:
-            r[f"pert_{f}"] = float(getattr(cat["perturbation"], f)[i])
+        for k, v in cat["info"].items():
+            r[k] = float(v[i])
         rows.append(r)
-    return MonteCarloResult(rows, cat["path_ned_ft"], summary_stats(rows), wall)
-
+    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall)
 
 
 def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoints=None) -> list[str]:
@@ -313,7 +291,8 @@ def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
         files.append(fp)
 
     hist("cost", "mc_cost_hist.png", "flight cost (eq. 3, all flights)", False)
-    hist("rms_position_error_ft", "mc_error_hist.png", "rms position error, ft (survivors)", True)
+    if any("rms_position_error" in r for res in results.values() for r in res.rows[:1]):
+        hist("rms_position_error", "mc_error_hist.png", "rms position error (survivors)", True)
     fig, ax = subplots(figsize=(5, 3.5))
     levels = list(results)
     ax.bar(levels, [100 * results[w].summary["crash_rate"] for w in levels])
@@ -325,13 +304,13 @@ def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
     files.append(fp)
     fig, ax = subplots(figsize=(6, 6))
     for i, (wl, res) in enumerate(results.items()):
-        for j, path in enumerate(res.paths[:200]):
+        for j, path in enumerate(res.paths[:200] if res.paths is not None else []):
             ax.plot(path[:, 1], path[:, 0], color=f"C{i}", lw=0.6, alpha=0.4, label=wl if j == 0 else None)
     if waypoints is not None:
         wp = np.asarray(waypoints)
         ax.plot(wp[:, 1], wp[:, 0], "k--o", lw=1.0, ms=4, label="waypoints")
-    ax.set_xlabel("east, ft")
-    ax.set_ylabel("north, ft")
+    ax.set_xlabel("position[1] (east)")
+    ax.set_ylabel("position[0] (north)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="upper left")
     fig.tight_layout()

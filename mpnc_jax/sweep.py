@@ -1,10 +1,12 @@
-"""Speed sweeps: at which target speed does each controller first fail on the test path?
+"""Speed sweeps: at which target speed does each controller first fail on its task?
 
-All speeds fly as one vmapped batch (one compiled program per controller). Paths
-at different speeds last differently long; every flight runs for the longest
-duration, the shorter ones hovering at the end point (the target holds there),
-so the crash verdict covers each whole path. Costs are therefore not compared
-across speeds here, only crash / no crash, when and why.
+Any system whose task has a target speed (``System.speed``): one scenario per
+speed, their tasks and initial states stacked, and each controller flies all
+speeds as one vmapped batch (one compiled program per controller). Tasks at
+different speeds last differently long; every flight runs for the longest, the
+shorter ones holding at their end point, so the crash verdict covers each whole
+task. Costs are therefore not compared across speeds here, only crash / no
+crash, when and why.
 """
 from __future__ import annotations
 
@@ -17,81 +19,90 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.compile import jit
-from mpnc_jax.flight import FlightSpec, fly_scan
+from mpnc_jax.flight import FlightSpec, fly_scan, metrics
 from mpnc_jax.progress import Progress
-from mpnc_jax.reference import PathTask, n_samples, paper_path
-from mpnc_jax.scenarios import helicopter_scenario, make_controller
 from mpnc_jax.systems.envelope import CRASH_REASONS
 
-
-def batched_flights(sc, controller, speeds) -> tuple:
-    """Fly ``controller`` on the paper path at each speed in ``speeds (B,)`` (vmapped).
-
-    Returns ``(records, final)`` with a leading batch axis, all flights
-    ``max(n_samples)`` long.
-    """
-    speeds = jnp.asarray(speeds, dtype=jnp.result_type(float))
-    n_steps = max(n_samples(paper_path(float(v)), sc.plant.dt) for v in np.asarray(speeds))
-
-    def one(v):
-        task = PathTask(path=paper_path(v), trim_attitude=sc.plant.trim_attitude, dt=sc.plant.dt)
-        spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=controller, task=task,
-                          weights=sc.weights, monitor=sc.monitor, n_steps=n_steps)
-        recs, _, final = fly_scan(spec, sc.s0, jax.random.PRNGKey(0))
-        return recs, final
-
-    return jit(jax.vmap(one))(speeds)
-
-
-#: Controllers a sweep can fly (feedback laws: one vmapped program per controller).
+#: Controllers a sweep flies by default (feedback laws: one vmapped program each).
 SWEEP_CONTROLLERS = ("lq", "lq-heading", "sdre")
 
 
-def speed_sweep(names, speeds, *, out=None, progress=True, status=None):
-    """Sweep controllers ``names`` over ``speeds`` (ft/s). Returns (markdown table, first failure per name).
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
+def batched_flights(scenarios, controller) -> tuple:
+    """Fly ``controller`` on every scenario of ``scenarios`` (same plant and task type;
+    targets differ) as one vmapped program. Returns ``(records, final)`` with a leading
+    batch axis, all flights ``max(n_steps)`` long."""
+    sc0 = scenarios[0]
+    n_steps = max(sc.n_steps for sc in scenarios)
+    tasks = _stack([sc.task for sc in scenarios])
+    s0s = _stack([sc.s0 for sc in scenarios])
+
+    def one(task, s0):
+        spec = FlightSpec(truth=sc0.truth, model=sc0.model, controller=controller, task=task,
+                          weights=sc0.weights, monitor=sc0.monitor, n_steps=n_steps)
+        recs, _, final = fly_scan(spec, s0, jax.random.PRNGKey(0))
+        return recs, final
+
+    return jit(jax.vmap(one))(tasks, s0s)
+
+
+def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None):
+    """Sweep controllers ``names`` of ``system`` (a :class:`mpnc_jax.registry.System`) over
+    ``speeds``. Returns (markdown table, first failure per name).
 
     With ``out``, ``sweep.json`` is rewritten after every controller, so a later
     failure keeps the finished rows. ``status``: optional callable told one line per phase.
     """
-    bad = [n for n in names if n not in SWEEP_CONTROLLERS]
-    if bad or not names:
-        raise ValueError(f"speed_sweep: controllers must be a non-empty list from {', '.join(SWEEP_CONTROLLERS)}, "
-                         f"got {list(names)}")
+    from mpnc_jax.scenario import make_controller
+
+    if system.speed is None:
+        raise ValueError(f"system {system.name!r} has no target-speed parameter to sweep")
+    if not names or any(n not in system.controllers or n == "mpnc" for n in names):
+        raise ValueError(f"speed_sweep: controllers must be a non-empty list of feedback laws of {system.name} "
+                         f"({', '.join(c for c in system.controllers if c != 'mpnc')}), got {list(names)}")
     say = status or (lambda _msg: None)
-    sc = helicopter_scenario(float(speeds[0]), status=status)
+    scenarios = [system.build(float(speeds[0]), status=status)]
+    scenarios += [system.build(float(v)) for v in speeds[1:]]
+    sc0 = scenarios[0]
+    reasons = getattr(sc0.monitor, "reasons", CRASH_REASONS)
+    units = system.speed.units
     rows, first_fail = [], {}
     bar = Progress(len(names), desc="sweep", enabled=progress)
     for name in names:
         say(f"{name}: compiling and flying {len(speeds)} speeds as one batch")
-        ctrl = make_controller(name, sc)
+        ctrl = make_controller(name, sc0)
         t0 = time.perf_counter()
-        recs, final = jax.block_until_ready(batched_flights(sc, ctrl, speeds))
+        recs, final = jax.block_until_ready(batched_flights(scenarios, ctrl))
         wall = time.perf_counter() - t0
+        m = jax.device_get(jax.vmap(lambda r, f: metrics(r, f, sc0.model.dt, sc0.model, sc0.task))(recs, final))
         codes = np.asarray(final.code)
         steps = np.asarray(final.crash_step)
-        pe = np.linalg.norm(np.asarray(recs.e)[..., 9:12], axis=-1)
-        scored = np.asarray(recs.scored)
         first_fail[name] = None
-        for i, v in enumerate(np.asarray(speeds)):
-            row = {"controller": name, "speed_ftps": float(v), "crashed": bool(codes[i]),
-                   "crash_reason": CRASH_REASONS[codes[i]] if codes[i] else None,
-                   "crash_time_s": float(steps[i] * sc.plant.dt) if codes[i] else None,
-                   "max_position_error_ft": float(pe[i][scored[i]].max()) if scored[i].any() else float("nan"),
+        for i, v in enumerate(speeds):
+            code = int(codes[i])
+            row = {"controller": name, "speed": float(v), "speed_units": units, "crashed": bool(code),
+                   "crash_reason": reasons[code] if code else None,
+                   "crash_time_s": float(steps[i] * sc0.model.dt) if code else None,
                    "batch_wall_seconds": wall}
+            if "max_position_error" in m:
+                row["max_position_error"] = float(m["max_position_error"][i])
             rows.append(row)
-            if codes[i] and first_fail[name] is None:
-                first_fail[name] = {"speed_ftps": float(v), "reason": row["crash_reason"], "time_s": row["crash_time_s"]}
+            if code and first_fail[name] is None:
+                first_fail[name] = {"speed": float(v), "reason": row["crash_reason"], "time_s": row["crash_time_s"]}
         if out:
             _write_sweep(out, rows, first_fail)
         bar.update(1)
     bar.close()
-    lines = ["| speed [ft/s] | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines = [f"| speed [{units}] | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for v in speeds:
         cells = []
         for name in names:
-            r = next(r for r in rows if r["controller"] == name and r["speed_ftps"] == float(v))
-            cells.append(f"crash @ {r['crash_time_s']:.1f}s ({r['crash_reason']})" if r["crashed"]
-                         else f"ok (max err {r['max_position_error_ft']:.1f} ft)")
+            r = next(r for r in rows if r["controller"] == name and r["speed"] == float(v))
+            ok = f"ok (max err {r['max_position_error']:.1f})" if "max_position_error" in r else "ok"
+            cells.append(f"crash @ {r['crash_time_s']:.1f}s ({r['crash_reason']})" if r["crashed"] else ok)
         lines.append(f"| {v:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines), first_fail
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mpnc_jax.flight import fly, flight_metrics
-from mpnc_jax.scenarios import flight_spec, helicopter_scenario, make_controller
+from mpnc_jax.systems.helicopter.scenario import flight_spec, helicopter_scenario, make_controller
 from mpnc_jax.systems.envelope import (
     CRASH_ATTITUDE, CRASH_ENVELOPE, CRASH_GROUND, CRASH_NONFINITE, CRASH_TRACKING,
 )

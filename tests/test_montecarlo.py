@@ -9,7 +9,7 @@ import pytest
 
 from mpnc_jax.flight import FlightSpec, flight_metrics, fly
 from mpnc_jax.montecarlo import run_montecarlo
-from mpnc_jax.scenarios import helicopter_scenario, make_controller
+from mpnc_jax.systems.helicopter.scenario import helicopter_scenario, make_controller
 from mpnc_jax.systems.helicopter import uncertainty as unc
 from mpnc_jax.systems.helicopter.disturbed import DisturbedHelicopter
 from mpnc_jax.systems.helicopter.params import HelicopterParams

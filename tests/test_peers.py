@@ -87,10 +87,10 @@ def test_casadi_dynamics_and_rk4(casadi_model):
 
 
 def test_casadi_desired_state_matches_reference(casadi_model):
-    """The NLP's symbolic eq. 14 equals mpnc_jax.reference.desired_state."""
+    """The NLP's symbolic eq. 14 equals mpnc_jax.systems.helicopter.path.desired_state."""
     import casadi as ca
 
-    from mpnc_jax.reference import desired_state
+    from mpnc_jax.systems.helicopter.path import desired_state
 
     _, _, nc = casadi_model
     X = ca.SX.sym("X", 12)
@@ -195,8 +195,8 @@ def test_shooting_flies_through_fly_and_beats_doing_nothing(pendulum_sc):
 
 def test_casadi_nmpc_solution_is_consistent(casadi_model):
     """NLP wiring: the returned plan obeys the RK4 model, its cost re-evaluated with
-    mpnc_jax.reference equals IPOPT's, bounds hold, and it beats zero control."""
-    from mpnc_jax.reference import desired_state, tracking_error
+    mpnc_jax.systems.helicopter.path equals IPOPT's, bounds hold, and it beats zero control."""
+    from mpnc_jax.systems.helicopter.path import desired_state, tracking_error
 
     params, B_r, nc = casadi_model
     N, dt = 10, 0.097

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mpnc_jax.montecarlo import run_montecarlo
-from mpnc_jax.scenarios import helicopter_scenario
+from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 from mpnc_jax.sharding import batch_mesh, pad_batch, padded_size
 
 N_STEPS = 40

@@ -18,7 +18,7 @@ Optimal control problem solved at every call of :meth:`CasadiNMPC.solve`::
 with ``e_j = X_j - x_des_j``. ``x_des_j`` is eq. 14 *on the predicted state*: the
 target NED velocity at sample ``k + j`` rotated into the body frame through the
 predicted attitude ``X_j``, trim roll/pitch, zero rates, desired yaw, target position
-(``mpnc_jax.reference.desired_state``, written symbolically). Documented
+(``mpnc_jax.systems.helicopter.path.desired_state``, written symbolically). Documented
 simplification: the yaw error is not wrapped inside the NLP; instead the desired yaws
 of the horizon are shifted once per solve by the multiple of 2 pi that brings the
 first one nearest the measured yaw (exact unless the yaw error crosses +-pi within

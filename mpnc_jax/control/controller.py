@@ -3,23 +3,52 @@
 A controller is a frozen pytree with three pure functions, in the init/update
 style of optax:
 
-* ``init(plant, task, s0, key) -> state``: controller state (weights, caches, ...).
-* ``plan(plant, task, state, s, k) -> (state, info)``: called every
+* ``init(model, task, m0, key) -> state``: controller state (weights, caches, ...)
+  from the initial *model* state ``m0`` (``model.n_state``).
+* ``plan(model, task, state, obs, k) -> (state, info)``: called every
   ``update_every`` samples before acting (MPNC trains over its horizon here;
-  feedback laws return the state unchanged).
-* ``act(plant, task, state, s, k) -> (u, state, info)``: the control deviation
-  ``u (n_u,)`` from ``plant.u_trim`` at sample ``k`` for truth state ``s``.
+  feedback laws return the state unchanged). Only controllers with
+  ``plans = True`` do anything here; drivers use that to choose how to run them.
+* ``act(model, task, state, obs, k) -> (u, state, info)``: the control deviation
+  ``u (n_u,)`` from ``model.u_trim`` at sample ``k``.
 
-``plant`` is the controller's *model* of the world (what it may simulate and
-linearize); the flight's truth plant can differ (disturbances, uncertainty).
+``obs`` is an :class:`Observation`, computed once per sample by the flight driver:
+the model state the truth plant lets a controller know (``truth.measure(s)``),
+the controller-space state ``x = model.observe(m)``, the desired state and the
+tracking error. A controller never sees the truth state, nor wind or filter
+states. ``model`` is the controller's *model* of the world (what it may simulate
+and linearize); the flight's truth plant can differ (disturbances, uncertainty).
 ``info`` values are pytrees of arrays with fixed shapes so that they stack under
 ``lax.scan``.
 """
 from __future__ import annotations
 
 import abc
+from typing import NamedTuple
+
+import jax
 
 from mpnc_jax import pytree
+
+
+class Observation(NamedTuple):
+    """What a controller knows at one sample (see the module docstring).
+
+    m: (model.n_state,) model state; x: (n_x,) controller-space state;
+    x_des: (n_x,) desired state; e: (n_x,) tracking error ``task.error(x, x_des)``.
+    """
+
+    m: jax.Array
+    x: jax.Array
+    x_des: jax.Array
+    e: jax.Array
+
+
+def observe(model, task, m: jax.Array, k) -> Observation:
+    """The :class:`Observation` of model state ``m`` at sample ``k`` (pure; jit/vmap it)."""
+    x = model.observe(m)
+    x_des = task.desired(x, k)
+    return Observation(m, x, x_des, task.error(x, x_des))
 
 
 class Controller(pytree.PyTreeNode, abc.ABC, kw_only=True):
@@ -27,11 +56,15 @@ class Controller(pytree.PyTreeNode, abc.ABC, kw_only=True):
 
     update_every: int = pytree.field(pytree_node=False, default=1)
 
-    @abc.abstractmethod
-    def init(self, plant, task, s0, key): ...
+    #: True for controllers whose ``plan`` does work (drivers then run plan and act as
+    #: separate programs, to measure each update's latency).
+    plans = False
 
-    def plan(self, plant, task, state, s, k):
+    @abc.abstractmethod
+    def init(self, model, task, m0, key): ...
+
+    def plan(self, model, task, state, obs: Observation, k):
         return state, {}
 
     @abc.abstractmethod
-    def act(self, plant, task, state, s, k): ...
+    def act(self, model, task, state, obs: Observation, k): ...

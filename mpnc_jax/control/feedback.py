@@ -1,9 +1,9 @@
 """Feedback-law controllers for closed-loop flights: LQ, heading-scheduled LQ, SDRE.
 
-All follow :class:`mpnc_jax.control.controller.Controller` and act on the task's
-tracking error ``e = task.tracking_error(x, k)`` with ``u = -K e`` (python-control
-sign convention, ARCHITECTURE.md). ``plant`` is the controller's model: it
-supplies ``observe`` and the discrete SDC pair ``sdc(x) -> (Phi, Gamma)``.
+All follow :class:`mpnc_jax.control.controller.Controller` and act on the tracking
+error ``obs.e`` of the sample's observation with ``u = -K e`` (python-control sign
+convention, ARCHITECTURE.md). ``model`` is the controller's model: it supplies the
+discrete SDC pair ``sdc(x) -> (Phi, Gamma)``.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.linalg.riccati import solve_dare_certified
-from mpnc_jax.control.sdre import sdre_gain
+from mpnc_jax.control.sdre import SDRE
 
 
 @jax.jit
@@ -40,61 +40,59 @@ class LQController(Controller):
 
     K: jax.Array
 
-    def init(self, plant, task, s0, key):
+    def init(self, model, task, m0, key):
         return ()
 
-    def act(self, plant, task, state, s, k):
-        e = task.tracking_error(plant.observe(s), k)
-        return -self.K @ e, state, {}
+    def act(self, model, task, state, obs, k):
+        return -self.K @ obs.e, state, {}
 
 
 class HeadingLQController(Controller):
     """The hover LQ gain applied to the error expressed in the current heading frame.
 
-    ``K`` was designed at heading ``psi_design``. Before applying it the inertial
-    position error components ``pos_index`` (x, y) are rotated by
-    ``psi_design - psi`` so that the gain sees the error as it would at its design
-    heading. ``psi_index`` locates psi in the controller vector.
+    ``K`` was designed at heading ``psi_design``. Before applying it the first two
+    inertial position error components (``task.position_index[:2]``, north and
+    east) are rotated by ``psi_design - psi`` (``psi = x[task.heading_index]``) so
+    that the gain sees the error as it would at its design heading. The task must
+    declare both indices (``ValueError`` at trace time otherwise).
     """
 
     K: jax.Array
     psi_design: jax.Array
-    psi_index: int = pytree.field(pytree_node=False, default=8)
-    pos_index: tuple = pytree.field(pytree_node=False, default=(9, 10))
 
-    def init(self, plant, task, s0, key):
+    def init(self, model, task, m0, key):
+        if task.heading_index is None or task.position_index is None:
+            raise ValueError(f"HeadingLQController needs a task with heading_index and position_index; "
+                             f"{type(task).__name__} has {task.heading_index!r}, {task.position_index!r}")
         return ()
 
-    def act(self, plant, task, state, s, k):
-        x = plant.observe(s)
-        e = task.tracking_error(x, k)
-        a = self.psi_design - x[self.psi_index]
+    def act(self, model, task, state, obs, k):
+        a = self.psi_design - obs.x[task.heading_index]
         c, sn = jnp.cos(a), jnp.sin(a)
-        i, j = self.pos_index
+        i, j = task.position_index[0], task.position_index[1]
+        e = obs.e
         ex, ey = e[i], e[j]
         e = e.at[i].set(c * ex - sn * ey).at[j].set(sn * ex + c * ey)
         return -self.K @ e, state, {}
 
 
 class SDREController(Controller):
-    """SDRE: at every sample solve the DARE on ``plant.sdc(x)`` and apply ``u = -K(x) e``.
+    """SDRE: at every sample solve the DARE on ``model.sdc(x)`` and apply ``u = -K(x) e``.
 
-    ``fallback_K`` (e.g. the hover LQ gain) is used at states where the Riccati
-    certificate fails; ``info["sdre_ok"]`` records which.
+    ``sdre`` is the design object (:class:`mpnc_jax.control.sdre.SDRE`: weights and
+    fallback gain, used where the Riccati certificate fails); MPNC uses the same
+    object for its inner law and cost-to-go. ``info["sdre_ok"]`` records where the
+    solve was certified.
     """
 
-    Q: jax.Array
-    R: jax.Array
-    fallback_K: jax.Array
+    sdre: SDRE
 
-    def init(self, plant, task, s0, key):
+    def init(self, model, task, m0, key):
         return ()
 
-    def gain(self, plant, x):
-        return sdre_gain(plant.sdc, x, self.Q, self.R, discrete=True, fallback_K=self.fallback_K)
+    def gain(self, model, x):
+        return self.sdre.gain(model.sdc, x)
 
-    def act(self, plant, task, state, s, k):
-        x = plant.observe(s)
-        g = self.gain(plant, x)
-        e = task.tracking_error(x, k)
-        return -g.K @ e, state, {"sdre_ok": g.ok}
+    def act(self, model, task, state, obs, k):
+        g = self.gain(model, obs.x)
+        return -g.K @ obs.e, state, {"sdre_ok": g.ok}

@@ -3,7 +3,6 @@
 Public API:
 
 * :class:`Policy`, :class:`MLP`, :func:`composite`, :func:`concat_features`,
-  :func:`helicopter_features` (``policy``)
 * :class:`CostWeights`, :func:`stage_cost`, :func:`terminal_cost` (``cost``)
 * :class:`Exact`, :class:`SDCJacobian`, :class:`FrozenPhi`, :class:`FrozenPhiK`,
   :class:`ReuseOverlap`, :func:`strategy_for_level`, :class:`JacobianCache` (``jacobians``)
@@ -19,7 +18,7 @@ from mpnc_jax.mpnc.jacobians import (
     init_cache, strategy_for_level,
 )
 from mpnc_jax.mpnc.optim import DeltaBarDeltaState, delta_bar_delta, scale_by_delta_bar_delta
-from mpnc_jax.mpnc.policy import MLP, Policy, composite, concat_features, helicopter_features
+from mpnc_jax.mpnc.policy import MLP, Policy, composite, concat_features
 from mpnc_jax.mpnc.rollout import RolloutAux, rollout
 from mpnc_jax.mpnc.train import MPNCConfig, TrainState, UpdateInfo, init_train_state, make_update, train_horizon
 
@@ -28,7 +27,7 @@ __all__ = [
     "Exact", "SDCJacobian", "FrozenPhi", "FrozenPhiK", "ReuseOverlap", "JacobianStrategy",
     "JacobianCache", "init_cache", "strategy_for_level",
     "DeltaBarDeltaState", "delta_bar_delta", "scale_by_delta_bar_delta",
-    "MLP", "Policy", "composite", "concat_features", "helicopter_features",
+    "MLP", "Policy", "composite", "concat_features",
     "RolloutAux", "rollout", "MPNCConfig", "TrainState", "UpdateInfo", "init_train_state",
     "make_update", "train_horizon",
 ]

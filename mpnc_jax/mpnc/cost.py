@@ -31,6 +31,24 @@ class CostWeights(pytree.PyTreeNode):
     R_sat: jax.Array
 
     @classmethod
+    def bryson(cls, e_max, u_max, *, sat_factor: float = 100.0, scale: float = 1.0) -> "CostWeights":
+        """Bryson's rule: ``Q = diag(1 / e_max^2) / scale``, ``R = diag(1 / u_max^2) / scale``,
+        ``R_sat = sat_factor R``.
+
+        ``e_max (n_x,)``: the error tolerated in each controller-state component;
+        ``u_max (n_u,)``: the control deviation tolerated per control (control units).
+        Costs are then "squared tolerated errors per sample"; ``scale`` divides them all
+        (SDRE design is invariant to it).
+        """
+        e_max = np.asarray(e_max, dtype=float)
+        u_max = np.asarray(u_max, dtype=float)
+        for name, v in (("e_max", e_max), ("u_max", u_max)):
+            if v.ndim != 1 or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"CostWeights.bryson: {name} must be a 1-D array of finite positive values, got {v}")
+        R = np.diag(1.0 / u_max ** 2) / scale
+        return cls.create(jnp.asarray(np.diag(1.0 / e_max ** 2) / scale), jnp.asarray(R), jnp.asarray(sat_factor * R))
+
+    @classmethod
     def create(cls, Q, R, R_sat=None) -> "CostWeights":
         """Validated weights (``R_sat`` defaults to zeros). Raises ``ValueError`` on bad input."""
         Q = jnp.asarray(Q)

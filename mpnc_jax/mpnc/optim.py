@@ -16,11 +16,13 @@ by the MPNC trainer; this is the one the paper used.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
+
+from mpnc_jax import pytree
 
 
 class DeltaBarDeltaState(NamedTuple):
@@ -49,15 +51,7 @@ def scale_by_delta_bar_delta(
 
     Returns the positive step ``eps * g``; ``delta_bar_delta`` negates it.
     """
-    for name, v in (("learning_rate", learning_rate), ("kappa", kappa), ("min_rate", min_rate)):
-        if not float(v) >= 0.0:
-            raise ValueError(f"delta-bar-delta: {name} must be >= 0, got {v}")
-    if not 0.0 <= float(phi) < 1.0:
-        raise ValueError(f"delta-bar-delta: phi must lie in [0, 1), got {phi}")
-    if not 0.0 <= float(theta) < 1.0:
-        raise ValueError(f"delta-bar-delta: theta must lie in [0, 1), got {theta}")
-    if not float(min_rate) <= float(max_rate):
-        raise ValueError(f"delta-bar-delta: min_rate {min_rate} > max_rate {max_rate}")
+    _check_dbd(learning_rate, kappa, phi, theta, min_rate, max_rate)
 
     def init_fn(params):
         rates = jax.tree.map(lambda p: jnp.full_like(p, learning_rate), params)
@@ -80,6 +74,22 @@ def scale_by_delta_bar_delta(
     return optax.GradientTransformation(init_fn, update_fn)
 
 
+def _check_dbd(learning_rate, kappa, phi, theta, min_rate, max_rate) -> None:
+    """Validate concrete hyperparameters (traced ones, e.g. from :class:`Optimizer`, pass)."""
+    vals = (learning_rate, kappa, phi, theta, min_rate, max_rate)
+    if any(isinstance(v, jax.core.Tracer) for v in vals):
+        return
+    for name, v in (("learning_rate", learning_rate), ("kappa", kappa), ("min_rate", min_rate)):
+        if not float(v) >= 0.0:
+            raise ValueError(f"delta-bar-delta: {name} must be >= 0, got {v}")
+    if not 0.0 <= float(phi) < 1.0:
+        raise ValueError(f"delta-bar-delta: phi must lie in [0, 1), got {phi}")
+    if not 0.0 <= float(theta) < 1.0:
+        raise ValueError(f"delta-bar-delta: theta must lie in [0, 1), got {theta}")
+    if not float(min_rate) <= float(max_rate):
+        raise ValueError(f"delta-bar-delta: min_rate {min_rate} > max_rate {max_rate}")
+
+
 def delta_bar_delta(
     learning_rate: float = 1e-2,
     kappa: float = 1e-3,
@@ -92,10 +102,54 @@ def delta_bar_delta(
 
     The state is ``(DeltaBarDeltaState, optax.ScaleState)`` (an ``optax.chain``).
     Rates are weight change per unit gradient, so they must match the cost's scale
-    (the helicopter uses 2e-6, ``mpnc_jax.scenarios.HELICOPTER_DBD``; these defaults
+    (the helicopter uses 2e-6, ``mpnc_jax.systems.helicopter.scenario.HELICOPTER_DBD``; these defaults
     diverge there).
     """
     return optax.chain(
         scale_by_delta_bar_delta(learning_rate, kappa, phi, theta, min_rate, max_rate),
         optax.scale(-1.0),
     )
+
+
+#: Optimizers :class:`Optimizer` builds by name besides optax's own (``optax.<name>``).
+FACTORIES = {"delta_bar_delta": delta_bar_delta}
+
+
+class Optimizer(pytree.PyTreeNode):
+    """An optimizer as a value: a factory name (static) and its hyperparameters (leaves).
+
+    ``Optimizer("delta_bar_delta", {"learning_rate": 2e-6, ...})`` or any optax alias,
+    ``Optimizer("adam", {"learning_rate": 1e-3})``. Being a pytree whose only static
+    part is a string, two controllers with equal settings share one compiled program,
+    and a changed learning rate (a leaf) does not recompile: no process-wide
+    singleton is needed. :meth:`build` returns the ``optax.GradientTransformation``
+    (call it inside the traced program).
+    """
+
+    name: str = pytree.field(pytree_node=False)
+    hyperparams: dict = pytree.field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.name not in FACTORIES and not callable(getattr(optax, self.name, None)):
+            raise ValueError(f"Optimizer: unknown optimizer {self.name!r}: not in "
+                             f"{sorted(FACTORIES)} nor an optax alias")
+        if self.name == "delta_bar_delta":
+            hp = {k: v for k, v in self.hyperparams.items() if not hasattr(v, "shape") or v.shape == ()}
+            _check_dbd(**{**dict(learning_rate=1e-2, kappa=1e-3, phi=0.2, theta=0.7, min_rate=1e-8,
+                                 max_rate=1.0), **hp})
+
+    def build(self) -> optax.GradientTransformation:
+        factory = FACTORIES.get(self.name) or getattr(optax, self.name)
+        return factory(**self.hyperparams)
+
+    def scaled(self, factor: float) -> "Optimizer":
+        """The same optimizer with every rate-like hyperparameter multiplied by ``factor``
+        (``learning_rate`` and, for delta-bar-delta, ``kappa``, ``min_rate``, ``max_rate``)."""
+        keys = ("learning_rate", "kappa", "min_rate", "max_rate")
+        hp = {k: (v * factor if k in keys else v) for k, v in self.hyperparams.items()}
+        return self.replace(hyperparams=hp)
+
+
+def as_transformation(optimizer: Any) -> optax.GradientTransformation:
+    """An :class:`Optimizer` built, or an ``optax.GradientTransformation`` as it is."""
+    return optimizer.build() if isinstance(optimizer, Optimizer) else optimizer

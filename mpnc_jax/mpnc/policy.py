@@ -9,8 +9,8 @@
   output is ``u_scale * MLP(z / z_scale)``: a deviation from ``u_trim``.
 * :func:`composite`: eq. 5 in the project's sign convention (ARCHITECTURE.md),
   ``u = alpha * Nnet(x, e; w) - (1 - alpha) * K(x) e``.
-* :func:`concat_features` (default) and :func:`helicopter_features` (the paper's
-  inputs for the 12-state controller vector).
+* :func:`concat_features` (default). Plant packages supply their own feature maps
+  (the helicopter's: ``mpnc_jax.systems.helicopter.scenario.helicopter_features``).
 """
 from __future__ import annotations
 
@@ -26,27 +26,6 @@ from mpnc_jax import pytree
 def concat_features(x: jax.Array, e: jax.Array) -> jax.Array:
     """Default feature map: ``concatenate([x, e])``, shape ``(2 n_x,)``."""
     return jnp.concatenate([x, e])
-
-
-#: Controller-vector indices (ARCHITECTURE.md order u, w, q, theta, v, p, phi, r, psi, x, y, z).
-HELI_BODY_RATES = (0, 4, 1, 5, 2, 7)   # u, v, w, p, q, r
-HELI_ANGLES = (8, 3, 6)                # psi, theta, phi
-
-
-def helicopter_features(x: jax.Array, e: jax.Array) -> jax.Array:
-    """The paper's network inputs for the helicopter, shape ``(24,)``.
-
-    ``x (12,)`` in the controller order (u, w, q, theta, v, p, phi, r, psi, x, y, z)
-    (ft/s, rad/s, rad, ft) and ``e (12,)`` the tracking error in the same order.
-    Returns ``(u, v, w, p, q, r, sin psi, sin theta, sin phi, cos psi, cos theta,
-    cos phi, e)``; the inertial position (x, y, z) is excluded from x (it enters
-    only through e).
-    """
-    if x.shape != (12,) or e.shape != (12,):
-        raise ValueError(f"helicopter_features expects x, e of shape (12,), got {x.shape}, {e.shape}")
-    vel = x[jnp.asarray(HELI_BODY_RATES)]
-    ang = x[jnp.asarray(HELI_ANGLES)]
-    return jnp.concatenate([vel, jnp.sin(ang), jnp.cos(ang), e])
 
 
 class MLP(nn.Module):

@@ -22,6 +22,7 @@ import optax
 from jax import lax
 
 from mpnc_jax import pytree
+from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.mpnc.jacobians import JacobianCache, JacobianStrategy, init_cache, record_cache
 from mpnc_jax.mpnc.rollout import rollout
 
@@ -39,7 +40,7 @@ def _concrete_float(a):
 class MPNCConfig(pytree.PyTreeNode):
     """MPNC settings. Counts are static; ``alpha`` is a leaf (changing it does not recompile).
 
-    hidden: hidden tanh units (paper: 50, 200). horizon: N samples per horizon.
+    hidden: hidden tanh units (paper: 50, 200; default 200, the paper's main setting). horizon: N samples per horizon.
     update: U samples between updates (``U <= N``). epochs: E >= 1 per update.
     alpha: eq. 5 blend in [0, 1] (0.7 in the paper). use_cost_to_go: eq. 10 on/off.
     Invalid values raise ``ValueError`` on construction (before anything is traced).
@@ -48,10 +49,10 @@ class MPNCConfig(pytree.PyTreeNode):
     ``(1 - alpha) K e`` acts; with alpha = 0.7 that is 30% of the SDRE gain, which
     must still stabilize the plant (it does for the helicopter; a cart-pole in
     notebook 05 needed alpha = 0.3). Optimizer rates scale with 1 / (cost scale):
-    see ``mpnc_jax.scenarios.HELICOPTER_DBD`` for how the helicopter's were chosen.
+    see ``mpnc_jax.systems.helicopter.scenario.HELICOPTER_DBD`` for how the helicopter's were chosen.
     """
 
-    hidden: int = pytree.field(pytree_node=False, default=50)
+    hidden: int = pytree.field(pytree_node=False, default=200)
     horizon: int = pytree.field(pytree_node=False, default=25)
     update: int = pytree.field(pytree_node=False, default=5)
     epochs: int = pytree.field(pytree_node=False, default=10)
@@ -91,20 +92,45 @@ class UpdateInfo(pytree.PyTreeNode):
     ok: jax.Array
 
 
-def init_train_state(policy, optimizer: optax.GradientTransformation, plant, cfg: MPNCConfig,
-                     key: jax.Array) -> TrainState:
-    """Fresh weights (small output layer), optimizer state and an empty cache."""
+class StaticTransformation(pytree.PyTreeNode):
+    """A user's ``optax.GradientTransformation`` carried as a static (identity-hashed) value."""
+
+    transformation: Any = pytree.field(pytree_node=False)
+
+    def build(self) -> optax.GradientTransformation:
+        return self.transformation
+
+
+def as_optimizer_value(optimizer):
+    """An :class:`~mpnc_jax.mpnc.optim.Optimizer` as it is; an optax transformation wrapped
+    in :class:`StaticTransformation` (a new instance then compiles a new program)."""
+    if isinstance(optimizer, (Optimizer, StaticTransformation)):
+        return optimizer
+    if isinstance(optimizer, optax.GradientTransformation):
+        return StaticTransformation(optimizer)
+    raise ValueError(f"optimizer must be an mpnc_jax.mpnc.optim.Optimizer or an optax.GradientTransformation, "
+                     f"got {type(optimizer).__name__}")
+
+
+def init_train_state(policy, optimizer, plant, cfg: MPNCConfig, key: jax.Array) -> TrainState:
+    """Fresh weights (small output layer), optimizer state and an empty cache.
+
+    ``optimizer``: an :class:`~mpnc_jax.mpnc.optim.Optimizer` or an optax transformation.
+    """
     params = policy.init(key, plant.n_x)
-    return TrainState(params, optimizer.init(params), init_cache(plant.n_x, plant.n_u, cfg.horizon))
+    tx = as_optimizer_value(optimizer).build()
+    return TrainState(params, tx.init(params), init_cache(plant.n_x, plant.n_u, cfg.horizon))
 
 
 def train_horizon(plant, task, policy, weights, sdre, cfg: MPNCConfig, strategy: JacobianStrategy,
-                  optimizer: optax.GradientTransformation, state: TrainState, s, k):
-    """E epochs over the horizon starting at truth state ``s (n_state,)``, sample ``k``.
+                  optimizer, state: TrainState, s, k):
+    """E epochs over the horizon starting at model state ``s (n_state,)``, sample ``k``.
 
-    Returns ``(new_state, UpdateInfo)``. Pure; ``strategy`` and ``optimizer`` are
-    static (hashable), everything else may be traced.
+    Returns ``(new_state, UpdateInfo)``. Pure; ``strategy`` is static (hashable),
+    ``optimizer`` an :class:`~mpnc_jax.mpnc.optim.Optimizer` (hyperparameters may be
+    traced) or an optax transformation; everything else may be traced.
     """
+    optimizer = as_optimizer_value(optimizer).build()
     cache = strategy.begin_horizon(state.cache, k)
 
     def epoch(rule, cache, carry):
@@ -144,7 +170,7 @@ def _later(epoch, rule, cache, carry):
     return carry, J_ok
 
 
-_train_horizon_jit = jax.jit(train_horizon, static_argnames=("strategy", "optimizer"))
+_train_horizon_jit = jax.jit(train_horizon, static_argnames=("strategy",))
 
 
 def check_state(s, name: str = "s") -> None:
@@ -153,13 +179,12 @@ def check_state(s, name: str = "s") -> None:
         return
     a = np.asarray(s)
     if a.ndim != 1:
-        raise ValueError(f"{name} must be a 1-D truth state, got shape {a.shape}")
+        raise ValueError(f"{name} must be a 1-D state, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} has non-finite entries: {a}")
 
 
-def make_update(policy, weights, sdre, cfg: MPNCConfig, strategy: JacobianStrategy,
-                optimizer: optax.GradientTransformation):
+def make_update(policy, weights, sdre, cfg: MPNCConfig, strategy: JacobianStrategy, optimizer):
     """The compiled update ``update(plant, task, state, s, k) -> (state, UpdateInfo)``.
 
     Validates eagerly; the returned function checks a concrete ``s`` for finiteness
@@ -169,8 +194,7 @@ def make_update(policy, weights, sdre, cfg: MPNCConfig, strategy: JacobianStrate
         raise ValueError(f"cfg must be an MPNCConfig, got {type(cfg).__name__}")
     if not isinstance(strategy, JacobianStrategy):
         raise ValueError(f"strategy must be a JacobianStrategy object (e.g. FrozenPhiK()), got {strategy!r}")
-    if not isinstance(optimizer, optax.GradientTransformation):
-        raise ValueError(f"optimizer must be an optax.GradientTransformation, got {type(optimizer).__name__}")
+    optimizer = as_optimizer_value(optimizer)
 
     def update(plant, task, state, s, k):
         check_state(s)

@@ -32,6 +32,10 @@ class CrashMonitor(pytree.PyTreeNode):
     max_error: float = 1e6
     error_index: tuple | None = pytree.field(pytree_node=False, default=None)
 
+    #: Names of the codes :meth:`check` returns (index = code). A subclass with codes of
+    #: its own extends the tuple (``reasons = CRASH_REASONS + ("rotor overspeed",)``).
+    reasons = CRASH_REASONS
+
     def check(self, s, x, e):
         """Return an int32 crash code (0 = fine) for truth state ``s``, controller state ``x``, error ``e``."""
         ee = e if self.error_index is None else e[jnp.asarray(self.error_index)]

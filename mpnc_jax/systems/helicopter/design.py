@@ -38,7 +38,7 @@ the exact term by default as ``A[w, theta] = g cos(phi) (cos theta - 1)/theta``,
 
 The aircraft actually trims at theta ~ +4.5 deg, phi ~ -2 deg, where the trim
 rotor force has body x and y components that this drift does not contain; the
-controller references that trim attitude (``mpnc_jax.reference``) and the
+controller references that trim attitude (``mpnc_jax.systems.helicopter.path``) and the
 residual is left to feedback, as in the paper.
 
 Discrete design pair and LAPACK

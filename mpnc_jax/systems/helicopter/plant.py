@@ -58,6 +58,11 @@ class HelicopterPlant(Plant):
     n_x: int = pytree.field(pytree_node=False, default=12)
     n_u: int = pytree.field(pytree_node=False, default=truth.N_U)
 
+    #: How plots show the commanded blade angles (rad shown in deg).
+    control_names = ("theta0 (0.75R)", "theta1c (lateral)", "theta1s (longitudinal)", "thetaT (tail)")
+    control_scale = 180.0 / math.pi
+    control_units = "deg"
+
     @property
     def dt(self) -> float:
         return self.params.dt

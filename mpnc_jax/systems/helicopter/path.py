@@ -369,11 +369,18 @@ def error_jacobian(x: jax.Array, target, trim_attitude) -> jax.Array:
 
 
 class PathTask(Task):
-    """The test path as a :class:`mpnc_jax.systems.base.Task`: target sampled at ``k dt``."""
+    """The test path as a :class:`mpnc_jax.systems.base.Task`: target sampled at ``k dt``.
+
+    Metrics read the inertial position ``x[9:12]`` (ft) and heading ``x[8]``.
+    """
 
     path: ReferencePath
     trim_attitude: jax.Array  # (2,) theta_trim, phi_trim, rad
     dt: float = pytree.field(pytree_node=False, default=PAPER_DT)
+
+    position_index = (IX, IY, IZ)
+    heading_index = IPSI
+    position_units = "ft"
 
     def desired(self, x, k):
         return desired_state(x, self.path.target(k * self.dt), (self.trim_attitude[0], self.trim_attitude[1]))

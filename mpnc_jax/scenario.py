@@ -1,0 +1,201 @@
+"""A scenario: everything a flight of any plant needs, and the controllers built for it.
+
+This module names no plant. A plant package builds a :class:`Scenario` with
+:func:`build_scenario` (model and truth plant, task, weights, monitor, initial
+state, length, network features) and the same factory then makes every
+controller for it:
+
+* ``lq``: constant LQ gain designed on ``model.sdc`` at the initial controller state;
+* ``lq-heading``: that gain applied in the current heading frame (tasks that declare
+  ``heading_index`` and ``position_index``);
+* ``sdre``: :class:`~mpnc_jax.control.feedback.SDREController` on the scenario's SDRE
+  design object (weights ``Q``, ``R``; the LQ gain as fallback);
+* ``mpnc``: :class:`~mpnc_jax.mpnc.controller.MPNCController` with the same SDRE design
+  object, the plant package's features, and defaults scaled to the plant.
+
+Defaults scaled to the plant (so that a new plant does not diverge on untuned
+settings): the network's output scale is half the span of the control box; the
+delta-bar-delta rates follow the cost's curvature in the controls,
+
+    learning_rate = DBD_GAIN / (N * mean_i(R_ii * u_scale_i^2)),  kappa = learning_rate / 10,
+    max_rate = 50 * learning_rate,
+
+with ``N`` the horizon and ``DBD_GAIN = 8.05e-4`` chosen so that the helicopter's
+measured rate (2e-6 at its default weights, horizon 25) is reproduced. A plant
+package may pass its own tuned :class:`~mpnc_jax.mpnc.optim.Optimizer` instead.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpnc_jax.control.feedback import HeadingLQController, LQController, SDREController, design_lq_gain
+from mpnc_jax.control.sdre import SDRE
+from mpnc_jax.flight import FlightSpec
+from mpnc_jax.mpnc.cost import CostWeights
+from mpnc_jax.mpnc.optim import Optimizer
+from mpnc_jax.mpnc.policy import concat_features
+from mpnc_jax.systems.envelope import CrashMonitor
+
+__all__ = ["CONTROLLERS", "DBD_GAIN", "Scenario", "build_scenario", "default_optimizer", "flight_spec",
+           "make_controller", "mpnc_controller"]
+
+#: Controller names every scenario offers (``lq-heading`` needs a task with a heading).
+CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc")
+
+#: Calibration of the default delta-bar-delta rate (module docstring).
+DBD_GAIN = 8.05e-4
+
+
+class Scenario(NamedTuple):
+    """A ready flight set-up (see the module docstring).
+
+    name: the system's name. model: the controller's plant (design model, trim,
+    limits; its ``n_state`` is what controllers integrate). truth: the plant flown
+    (``model`` itself, or a truth plant that measures into it). task, weights,
+    monitor: what is tracked, how it is scored, when a flight ends. s0: initial
+    *truth* state. n_steps: flight length in samples. lq_gain: (n_u, n_x) LQ gain at
+    the initial controller state (LQ controller; SDRE and MPNC fallback). features,
+    z_scale: the MPNC network's input map and scale. optimizer: MPNC optimizer for
+    this cost scale (None: :func:`default_optimizer`). mpnc_defaults: overrides of
+    :func:`mpnc_controller`'s defaults for this plant (e.g. ``alpha``).
+    """
+
+    name: str
+    model: Any
+    truth: Any
+    task: Any
+    weights: CostWeights
+    monitor: Any
+    s0: jax.Array
+    n_steps: int
+    lq_gain: jax.Array
+    features: Callable = concat_features
+    z_scale: Any = 1.0
+    optimizer: Any = None
+    mpnc_defaults: dict = {}
+
+    @property
+    def plant(self):
+        """The controller's model plant (alias of ``model``)."""
+        return self.model
+
+    @property
+    def x0(self) -> jax.Array:
+        """Initial controller-space state ``model.observe(truth.measure(s0))``."""
+        return self.model.observe(self.truth.measure(self.s0))
+
+
+def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int, s0=None, truth=None,
+                   monitor=None, features: Callable = concat_features, z_scale=1.0, optimizer=None,
+                   mpnc_defaults: dict | None = None, status=None) -> Scenario:
+    """A :class:`Scenario` with its LQ gain designed; checks shapes (``ValueError``).
+
+    ``s0``: initial truth state (default: ``truth`` is ``model`` and ``s0`` its
+    ``s_trim`` if it has one, else zeros). ``truth`` defaults to ``model``;
+    ``monitor`` to a :class:`~mpnc_jax.systems.envelope.CrashMonitor` that ends a
+    flight only on non-finite states. ``status``: optional callable told each phase.
+    Raises ``ValueError`` when the LQ design pair at the initial state is not
+    stabilizable for the weights.
+    """
+    truth = model if truth is None else truth
+    monitor = CrashMonitor() if monitor is None else monitor
+    if s0 is None:
+        s0 = getattr(truth, "s_trim", None)
+        s0 = jnp.zeros(truth.n_state) if s0 is None else s0
+    s0 = jnp.asarray(s0)
+    if s0.shape != (truth.n_state,):
+        raise ValueError(f"build_scenario: s0 must have shape ({truth.n_state},), got {s0.shape}")
+    if not bool(jnp.all(jnp.isfinite(s0))):
+        raise ValueError("build_scenario: s0 has non-finite entries")
+    # the shape contract of the pieces, checked once here (FlightSpec does it again per flight)
+    FlightSpec(truth=truth, model=model, controller=LQController(K=jnp.zeros((model.n_u, model.n_x))),
+               task=task, weights=weights, monitor=monitor, n_steps=int(n_steps))
+    if status is not None:
+        status("designing the LQ gain at the initial state")
+    x0 = _initial_x(model, truth, s0)
+    K = design_lq_gain(model, x0, weights.Q, weights.R)
+    return Scenario(name, model, truth, task, weights, monitor, s0, int(n_steps), K, features,
+                    jnp.asarray(z_scale), optimizer, dict(mpnc_defaults or {}))
+
+
+@jax.jit
+def _initial_x(model, truth, s0):
+    return model.observe(truth.measure(s0))
+
+
+def default_optimizer(model, weights: CostWeights, horizon: int, u_scale=None) -> Optimizer:
+    """Delta-bar-delta with rates scaled to the cost (module docstring)."""
+    if u_scale is None:
+        u_scale = 0.5 * (np.asarray(model.u_max) - np.asarray(model.u_min))
+    curv = float(np.mean(np.diag(np.asarray(weights.R)) * np.asarray(u_scale) ** 2))
+    if not (np.isfinite(curv) and curv > 0):
+        raise ValueError(f"default_optimizer: R and the control span give a non-positive curvature {curv}")
+    lr = DBD_GAIN / (int(horizon) * curv)
+    return Optimizer("delta_bar_delta", {"learning_rate": lr, "kappa": lr / 10.0, "phi": 0.2, "theta": 0.7,
+                                         "max_rate": 50.0 * lr})
+
+
+def mpnc_controller(sc: Scenario, *, level="3", hidden: int = 200, horizon: int = 25, update: int = 5,
+                    epochs: int = 10, alpha: float = 0.7, cost_to_go: bool = True, seed: int = 0,
+                    optimizer=None, **overrides):
+    """MPNC for scenario ``sc`` (defaults: the paper's 200 neurons, 25/5, 10 epochs, level 3,
+    alpha 0.7, cost-to-go), overridden by ``sc.mpnc_defaults`` and then by explicit keywords.
+
+    The network's initialization seed is the flight's PRNG key (``mpnc fly --seed``);
+    ``seed`` is accepted for the CLI's option set and not used otherwise.
+    """
+    from mpnc_jax.mpnc.controller import MPNCController
+    from mpnc_jax.mpnc.jacobians import strategy_for_level
+    from mpnc_jax.mpnc.train import MPNCConfig
+
+    del seed
+    opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
+                cost_to_go=cost_to_go)
+    opts.update({k: v for k, v in sc.mpnc_defaults.items() if k in opts and k not in overrides})
+    opts.update(overrides)
+    unknown = set(opts) - {"level", "hidden", "horizon", "update", "epochs", "alpha", "cost_to_go"}
+    if unknown:
+        raise ValueError(f"mpnc_controller: unknown option(s) {sorted(unknown)}")
+    cfg = MPNCConfig(hidden=int(opts["hidden"]), horizon=int(opts["horizon"]), update=int(opts["update"]),
+                     epochs=int(opts["epochs"]), alpha=float(opts["alpha"]), use_cost_to_go=bool(opts["cost_to_go"]))
+    if optimizer is None:
+        optimizer = sc.optimizer if sc.optimizer is not None else default_optimizer(sc.model, sc.weights, cfg.horizon)
+    return MPNCController.create(sc.model, sc.weights, cfg, strategy=strategy_for_level(opts["level"]),
+                                 optimizer=optimizer, features=sc.features, z_scale=sc.z_scale,
+                                 sdre=sdre_design(sc))
+
+
+def sdre_design(sc: Scenario) -> SDRE:
+    """The scenario's one SDRE design object: its weights, the LQ gain as fallback."""
+    return SDRE(sc.weights.Q, sc.weights.R, sc.lq_gain)
+
+
+def make_controller(name: str, sc: Scenario, **mpnc_options):
+    """Controller object for a name in :data:`CONTROLLERS`; ``mpnc_options`` go to
+    :func:`mpnc_controller` (ignored by the feedback laws). ``ValueError`` if unknown."""
+    if name == "lq":
+        return LQController(K=sc.lq_gain)
+    if name == "lq-heading":
+        if sc.task.heading_index is None or sc.task.position_index is None:
+            raise ValueError(f"lq-heading needs a task with a heading and a position; {sc.name}'s "
+                             f"{type(sc.task).__name__} declares none")
+        return HeadingLQController(K=sc.lq_gain, psi_design=sc.x0[sc.task.heading_index])
+    if name == "sdre":
+        return SDREController(sdre=sdre_design(sc))
+    if name == "mpnc":
+        return mpnc_controller(sc, **mpnc_options)
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+
+
+def flight_spec(sc: Scenario, controller, n_steps: int | None = None, *, truth=None) -> FlightSpec:
+    """FlightSpec of the scenario for ``controller``; ``n_steps`` (default: the whole
+    task) shortens it; ``truth`` replaces the plant flown (e.g. a disturbed one)."""
+    n = sc.n_steps if n_steps is None else int(n_steps)
+    if n < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    return FlightSpec(truth=sc.truth if truth is None else truth, model=sc.model, controller=controller,
+                      task=sc.task, weights=sc.weights, monitor=sc.monitor, n_steps=n)

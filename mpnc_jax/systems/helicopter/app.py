@@ -1,0 +1,46 @@
+"""The helicopter's registration with the CLI and the benchmarks (``--system helicopter``).
+
+Everything the edge needs, in one object (:class:`mpnc_jax.registry.System`): the
+scenario at a target speed, the speed range of the test path, the trim report of
+``mpnc trim`` and the Monte-Carlo perturbation (Dryden turbulence and parameter
+uncertainty in the truth plant only).
+"""
+from __future__ import annotations
+
+from mpnc_jax.registry import SpeedRange, System
+from mpnc_jax.systems.helicopter.path import paper_max_speed, paper_path_length
+from mpnc_jax.systems.helicopter.trim import check_trim_point
+from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
+
+
+def _scenario(speed: float = 20.0, status=None):
+    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
+
+    return helicopter_scenario(speed, status=status)
+
+
+def _trim_report(speed: float, altitude: float, status=None) -> dict:
+    from mpnc_jax.systems.helicopter.params import HelicopterParams
+    from mpnc_jax.systems.helicopter.trim import trim_report
+
+    return trim_report(HelicopterParams(), speed, altitude, status=status)
+
+
+def _perturbation(scenario, wind, uncertainty: float):
+    from mpnc_jax.systems.helicopter.disturbed import helicopter_perturbation
+
+    return helicopter_perturbation(scenario, wind, uncertainty)
+
+
+SYSTEM = System(
+    name="helicopter",
+    description="UH-60-class helicopter (26-state truth, 12-state SDC design model) on the paper's 3-D test path",
+    scenario=_scenario,
+    speed=SpeedRange(default=20.0, max=paper_max_speed(), units="ft/s",
+                     why=f"the test path's speed profile (4 ft/s^2 ramps over {paper_path_length():.0f} ft) "
+                         f"peaks at {paper_max_speed():.1f} ft/s"),
+    trim_report=_trim_report,
+    trim_check=check_trim_point,
+    perturbation=_perturbation,
+    wind_levels=tuple(WIND_LEVELS),
+)

@@ -1,0 +1,131 @@
+"""The paper's helicopter test flight as a :class:`mpnc_jax.scenario.Scenario`.
+
+Cost weights (eq. 3), Bryson's rule (:meth:`CostWeights.bryson`), in controller order
+(u, w, q, theta, v, p, phi, r, psi, x, y, z) and units ft, ft/s, rad, rad/s:
+``e_max`` = 5 ft/s for body velocities, 0.35 rad/s (20 deg/s) for rates, 0.17 rad
+(10 deg) for roll/pitch and yaw, 4 ft for position; ``u_max`` = 0.087 rad (5 deg)
+for every blade angle; ``R_sat = 100 R`` on the part of a command beyond its limit.
+Costs are then in "squared tolerated errors per sample" and summed over the
+flight; ``scale`` divides them all (SDRE design is invariant to it).
+
+Controllers come from the generic factory (:func:`mpnc_jax.scenario.make_controller`);
+this module adds the helicopter's network features and its measured MPNC rates.
+"""
+from __future__ import annotations
+
+import math
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpnc_jax.mpnc.cost import CostWeights
+from mpnc_jax.mpnc.optim import Optimizer
+from mpnc_jax.scenario import CONTROLLERS as GENERIC_CONTROLLERS
+from mpnc_jax.scenario import Scenario, build_scenario, flight_spec, make_controller, mpnc_controller  # noqa: F401
+from mpnc_jax.systems.helicopter.path import PathTask, n_samples, paper_max_speed, paper_path, paper_path_length
+from mpnc_jax.systems.helicopter.plant import HelicopterCrashMonitor, HelicopterPlant, hover_plant
+
+CONTROLLERS = GENERIC_CONTROLLERS
+
+#: e_max per controller-state component (see module docstring).
+E_MAX = np.array([5.0, 5.0, 0.35, 0.17, 5.0, 0.35, 0.17, 0.35, 0.17, 4.0, 4.0, 4.0])
+U_MAX = np.full(4, 5.0 * math.pi / 180.0)
+
+
+def default_weights(scale: float = 1.0) -> CostWeights:
+    return CostWeights.bryson(E_MAX, U_MAX, sat_factor=100.0, scale=scale)
+
+
+#: The helicopter scenario is a :class:`mpnc_jax.scenario.Scenario` (kept as a name).
+HelicopterScenario = Scenario
+
+_PLANT_CACHE: dict = {}
+
+
+def check_speed(speed: float) -> float:
+    """Validate a test-path target speed: finite, in ``(0, paper_max_speed()]`` ft/s."""
+    vmax = paper_max_speed()
+    if not (isinstance(speed, (int, float, np.floating, np.integer)) and math.isfinite(speed) and 0 < speed <= vmax):
+        raise ValueError(f"speed must lie in (0, {vmax:.1f}] ft/s: the test path's speed profile "
+                         f"(4 ft/s^2 ramps over {paper_path_length():.0f} ft) peaks at {vmax:.1f} ft/s; got {speed}")
+    return float(speed)
+
+
+@jax.jit
+def _start_state(plant: HelicopterPlant, path):
+    pos0, _, psi0 = path.target(0.0)
+    return plant.initial_state(pos0, psi0)
+
+
+def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plant: HelicopterPlant | None = None,
+                        weights: CostWeights | None = None, status=None) -> Scenario:
+    """The paper's test flight at target ``speed`` ft/s: plant trimmed in hover at the start.
+
+    ``speed`` must lie in ``(0, paper_max_speed()]`` (52.6 ft/s; ``ValueError``
+    otherwise). The hover plant (trim + quasi-steady control linearization) is
+    cached per altitude within the process. ``status``: optional callable told one
+    line per set-up phase (trimming, linearizing, designing).
+    """
+    check_speed(speed)
+    if plant is None:
+        if altitude_ft not in _PLANT_CACHE:
+            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status)
+        plant = _PLANT_CACHE[altitude_ft]
+    path = paper_path(speed)
+    task = PathTask(path=path, trim_attitude=plant.trim_attitude, dt=plant.dt)
+    s0 = _start_state(plant, path)
+    weights = default_weights() if weights is None else weights
+    if status is not None:
+        status("designing the hover LQ gain")
+    return build_scenario("helicopter", plant, task, weights, n_steps=n_samples(path, plant.dt), s0=s0,
+                          monitor=HelicopterCrashMonitor(), features=helicopter_features, z_scale=Z_SCALE,
+                          optimizer=HELICOPTER_OPTIMIZER)
+
+
+#: Controller-vector indices (ARCHITECTURE.md order u, w, q, theta, v, p, phi, r, psi, x, y, z).
+HELI_BODY_RATES = (0, 4, 1, 5, 2, 7)   # u, v, w, p, q, r
+HELI_ANGLES = (8, 3, 6)                # psi, theta, phi
+
+
+def helicopter_features(x: jax.Array, e: jax.Array) -> jax.Array:
+    """The paper's network inputs for the helicopter, shape ``(24,)``.
+
+    ``x (12,)`` in the controller order (u, w, q, theta, v, p, phi, r, psi, x, y, z)
+    (ft/s, rad/s, rad, ft) and ``e (12,)`` the tracking error in the same order.
+    Returns ``(u, v, w, p, q, r, sin psi, sin theta, sin phi, cos psi, cos theta,
+    cos phi, e)``; the inertial position (x, y, z) is excluded from x (it enters
+    only through e).
+    """
+    if x.shape != (12,) or e.shape != (12,):
+        raise ValueError(f"helicopter_features expects x, e of shape (12,), got {x.shape}, {e.shape}")
+    vel = x[jnp.asarray(HELI_BODY_RATES)]
+    ang = x[jnp.asarray(HELI_ANGLES)]
+    return jnp.concatenate([vel, jnp.sin(ang), jnp.cos(ang), e])
+
+
+
+#: Feature scales for the helicopter network inputs (``helicopter_features`` order:
+#: u v w [ft/s], p q r [rad/s], sin/cos of psi theta phi, then e in controller order):
+#: the network sees ``z / Z_SCALE`` of order one.
+Z_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 0.3), np.ones(6), E_MAX])
+
+
+#: Delta-bar-delta settings for the helicopter at ``default_weights()``. The rates are
+#: weight change per unit of cost gradient, so they scale with 1 / (cost scale). Chosen
+#: by a sweep over one 25-sample horizon at four points of an SDRE flight (level 1,
+#: 10 epochs): initial rate 1e-6 / 2e-6 / 5e-6 (kappa = rate / 10) and adam(1e-3);
+#: 2e-6 lowered the horizon cost most reliably (227 -> 25, 406 -> 49, 154 -> 87);
+#: 5e-6 overshot for the first epochs, the paper-style kappa = 1e-3 with rate 1e-2
+#: diverged to NaN in the first update.
+HELICOPTER_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=1e-4)
+
+
+#: The measured rates as an optimizer value (equal settings share compiled programs).
+HELICOPTER_OPTIMIZER = Optimizer("delta_bar_delta", dict(HELICOPTER_DBD))
+
+
+def helicopter_mpnc(sc: Scenario, **options):
+    """The paper's MPNC for the helicopter scenario (defaults: 200 neurons, 25/5, 10 epochs,
+    level 3, alpha 0.7, cost-to-go, the measured delta-bar-delta rates): the generic
+    :func:`mpnc_jax.scenario.mpnc_controller` on this scenario."""
+    return mpnc_controller(sc, **options)
