@@ -6,7 +6,7 @@ either way by symmetry) and angular rate (rad/s). Control: torque deviation
 
     theta'' = (g / l) sin(theta) - b / (m l^2) omega + tau / (m l^2)
 
-Truth step: classical RK4 over ``dt`` with ``n_substeps`` sub-steps, torque held
+Truth step: the shared classical RK4 (:func:`mpnc_jax.systems.integrate.rk4`) over ``dt`` with ``n_substeps`` sub-steps, torque held
 (zero-order hold). Design model: automatic SDC of the continuous vector field
 (:func:`mpnc_jax.control.sdc.auto_sdc`; here it reproduces the textbook
 ``(g/l) sin(theta)/theta`` factor), discretized by zero-order hold
@@ -21,24 +21,9 @@ from mpnc_jax import pytree
 from mpnc_jax.control.sdc import auto_sdc
 from mpnc_jax.linalg.discretize import discretize
 from mpnc_jax.systems.base import Plant
+from mpnc_jax.systems.integrate import rk4
 
-__all__ = ["Pendulum", "rk4_step"]
-
-
-def rk4_step(f, x, u, dt, n_substeps: int = 1):
-    """``n_substeps`` classical RK4 steps of ``x' = f(x, u)`` over ``dt`` with u held."""
-    h = dt / n_substeps
-
-    def one(x):
-        k1 = f(x, u)
-        k2 = f(x + 0.5 * h * k1, u)
-        k3 = f(x + 0.5 * h * k2, u)
-        k4 = f(x + h * k3, u)
-        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-    for _ in range(n_substeps):
-        x = one(x)
-    return x
+__all__ = ["Pendulum"]
 
 
 class Pendulum(Plant):
@@ -67,7 +52,7 @@ class Pendulum(Plant):
 
     def step(self, s: jax.Array, u: jax.Array) -> jax.Array:
         c = self.commanded(u) - self.u_trim
-        return rk4_step(self.vector_field, s, c, self.dt, self.n_substeps)
+        return rk4(self.vector_field, self.dt, self.n_substeps)(s, c)
 
     def observe(self, s: jax.Array) -> jax.Array:
         return s
