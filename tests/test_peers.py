@@ -5,8 +5,9 @@ itself tested against the 6DOF equations) for the CasADi symbolics; a plain RK4 
 ``drift6 + B_r u`` for the CasADi discretization; mpnc_jax's SDREController flight
 for the python-control loop (same DARE, independent solver); central finite
 differences for the shooting gradient. The helicopter scenario (trim) is too slow
-for this file's budget, so the loop and shooting tests fly the pendulum plant; the
-benchmark (``python -m benchmarks peers``) runs the helicopter check.
+for this file's budget, so the loop and shooting tests fly a pendulum scenario
+(:class:`mpnc_jax.scenario.Scenario`); the benchmark (``python -m benchmarks peers``)
+runs the helicopter check.
 """
 from __future__ import annotations
 
@@ -17,11 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient, ShootingMPC
+from mpnc_jax.baselines.shooting import ShootingMPC
 from mpnc_jax.control.feedback import SDREController, design_lq_gain
+from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.flight import FlightSpec, fly
 from mpnc_jax.mpnc.cost import CostWeights
-from mpnc_jax.mpnc.optim import delta_bar_delta
+from mpnc_jax.mpnc.jacobians import Exact, SDCJacobian
+from mpnc_jax.mpnc.optim import Optimizer
+from mpnc_jax.scenario import Scenario
 from mpnc_jax.systems.base import SetpointTask
 from mpnc_jax.systems.envelope import CrashMonitor
 from mpnc_jax.systems.helicopter import design
@@ -109,12 +113,12 @@ def test_casadi_desired_state_matches_reference(casadi_model):
 
 @pytest.fixture(scope="module")
 def pendulum_sc():
-    """A scenario-shaped bundle (the fields the peers' loops read) around the pendulum."""
+    """A pendulum :class:`Scenario` (its own truth; LQ gain designed upright)."""
     p = Pendulum()
     w = CostWeights.create(jnp.diag(jnp.array([10.0, 1.0])), jnp.eye(1) * 0.1, jnp.eye(1) * 10.0)
     K = design_lq_gain(p, jnp.zeros(2), w.Q, w.R)
-    return types.SimpleNamespace(plant=p, task=SetpointTask(x_ref=jnp.zeros(2)), weights=w, monitor=CrashMonitor(),
-                                 s0=jnp.array([0.9, 0.0]), n_steps=100, lq_gain=K)
+    return Scenario(name="pendulum", model=p, truth=p, task=SetpointTask(x_ref=jnp.zeros(2)), weights=w,
+                    monitor=CrashMonitor(), s0=jnp.array([0.9, 0.0]), n_steps=100, lq_gain=K)
 
 
 def test_python_control_loop_matches_sdre_controller(pendulum_sc):
@@ -122,8 +126,8 @@ def test_python_control_loop_matches_sdre_controller(pendulum_sc):
     from benchmarks.peers import python_control_sdre_flight
 
     sc = pendulum_sc
-    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=SDREController(Q=sc.weights.Q, R=sc.weights.R,
-                      fallback_K=sc.lq_gain), task=sc.task, weights=sc.weights, monitor=sc.monitor, n_steps=sc.n_steps)
+    spec = FlightSpec(truth=sc.truth, model=sc.model, controller=SDREController(sdre=SDRE(sc.weights.Q, sc.weights.R,
+                      sc.lq_gain)), task=sc.task, weights=sc.weights, monitor=sc.monitor, n_steps=sc.n_steps)
     ref = fly(spec, sc.s0)
     out = python_control_sdre_flight(sc, reference=ref, n_compare=40, tol=1e-9)
     assert out["scored_steps"] == sc.n_steps and not out["crashed"]
@@ -139,15 +143,15 @@ def test_python_control_loop_matches_sdre_controller(pendulum_sc):
 # --------------------------------------------------------------------------- shooting MPC
 
 
-def _shooting(sc, gradient, epochs=12, horizon=20, update=4, lr=0.05):
-    opt = delta_bar_delta(learning_rate=lr, kappa=lr / 10, max_rate=10 * lr)
-    return ShootingMPC.create(sc.weights, horizon=horizon, update=update, epochs=epochs, gradient=gradient,
+def _shooting(sc, strategy, epochs=12, horizon=20, update=4, lr=0.05):
+    opt = Optimizer("delta_bar_delta", dict(learning_rate=lr, kappa=lr / 10, max_rate=10 * lr))
+    return ShootingMPC.create(sc.weights, horizon=horizon, update=update, epochs=epochs, strategy=strategy,
                               optimizer=opt, fallback_K=sc.lq_gain)
 
 
 def test_shooting_exact_gradient_matches_finite_differences(pendulum_sc):
     sc = pendulum_sc
-    ctrl = _shooting(sc, ExactGradient(), horizon=8)
+    ctrl = _shooting(sc, Exact(), horizon=8)
     U = jnp.asarray(np.random.default_rng(0).normal(size=(8, 1)))
     J = lambda U: ctrl.horizon_cost(sc.plant, sc.task, U, sc.s0, 0)  # noqa: E731
     g = np.asarray(jax.jit(jax.grad(J))(U))
@@ -160,10 +164,10 @@ def test_shooting_exact_gradient_matches_finite_differences(pendulum_sc):
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("gradient", [ExactGradient(), SDCGradient()], ids=["exact", "sdc"])
-def test_shooting_reduces_horizon_cost(pendulum_sc, gradient):
+@pytest.mark.parametrize("strategy", [Exact(), SDCJacobian()], ids=["exact", "sdc"])
+def test_shooting_reduces_horizon_cost(pendulum_sc, strategy):
     sc = pendulum_sc
-    ctrl = _shooting(sc, gradient)
+    ctrl = _shooting(sc, strategy)
     U0 = jnp.zeros((ctrl.horizon, 1))
     U, Js, ok = jax.jit(ctrl.optimize)(sc.plant, sc.task, U0, sc.s0, 0)
     Js = np.asarray(Js)
@@ -174,8 +178,8 @@ def test_shooting_reduces_horizon_cost(pendulum_sc, gradient):
 
 def test_shooting_flies_through_fly_and_beats_doing_nothing(pendulum_sc):
     sc = pendulum_sc
-    ctrl = _shooting(sc, SDCGradient())
-    spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=ctrl, task=sc.task, weights=sc.weights,
+    ctrl = _shooting(sc, SDCJacobian())
+    spec = FlightSpec(truth=sc.truth, model=sc.model, controller=ctrl, task=sc.task, weights=sc.weights,
                       monitor=sc.monitor, n_steps=sc.n_steps)
     res = fly(spec, sc.s0, progress=False, jit_whole=False)
     assert res.update_seconds.shape == (spec.n_chunks,)
@@ -202,7 +206,7 @@ def test_casadi_nmpc_solution_is_consistent(casadi_model):
     N, dt = 10, 0.097
     lim = np.deg2rad([20.0, 20.0, 20.0, 45.0])
     plant = types.SimpleNamespace(params=params, B_r=B_r, dt=dt, u_trim=np.deg2rad([15.0, 0.0, 0.0, 40.0]),
-                                  u_limits=lim, trim_attitude=np.array([0.05, -0.03]))
+                                  u_min=-lim, u_max=lim, trim_attitude=np.array([0.05, -0.03]))
     w = CostWeights.create(jnp.diag(jnp.asarray(1.0 / X_SCALE ** 2)), jnp.eye(4) * 10.0)
     P = np.diag(2.0 / X_SCALE ** 2)
     nmpc = nc.CasadiNMPC(plant, w, horizon=N, max_iter=200, max_cpu_time=30.0, tol=1e-10)
@@ -237,3 +241,11 @@ def test_casadi_nmpc_solution_is_consistent(casadi_model):
     # be removed within 1 s, so the margin is small but well above the tolerance)
     assert info["cost"] < 0.99 * cost(np.stack(Xz), np.zeros((N, 4)))
     assert np.abs(U).max() > 1e-3   # it actually moved the controls
+
+
+def test_casadi_nmpc_check_scenario_refuses_other_plants(pendulum_sc):
+    """The NMPC models the helicopter only: any other scenario is refused by name, before casadi."""
+    from mpnc_jax.baselines import nmpc_casadi
+
+    with pytest.raises(ValueError, match="helicopter"):
+        nmpc_casadi.check_scenario(pendulum_sc)

@@ -13,7 +13,7 @@ Optimal control problem solved at every call of :meth:`CasadiNMPC.solve`::
 
     min  sum_{j<N} e_j'Q e_j + u_j'R u_j  +  e_N' P e_N
     s.t. X_0 = x_meas,  X_{j+1} = F_rk4(X_j, U_j),
-         -u_limits <= u_trim + U_j <= u_limits          (hard bounds: u_over = 0)
+         u_min <= u_trim + U_j <= u_max                 (hard bounds: u_over = 0)
 
 with ``e_j = X_j - x_des_j``. ``x_des_j`` is eq. 14 *on the predicted state*: the
 target NED velocity at sample ``k + j`` rotated into the body frame through the
@@ -30,6 +30,10 @@ its first node replaced by the measurement. IPOPT with ``print_level 0``, exact
 Hessian (CasADi AD), ``max_iter`` and ``max_cpu_time`` per solve; a solve that stops
 on those limits returns its last iterate, flagged ``success=False`` in the info.
 
+Scenario: :func:`check_scenario` says whether a :class:`mpnc_jax.scenario.Scenario`
+is one this NMPC can model (the helicopter's: a ``HelicopterPlant`` model flying a
+``PathTask``); :func:`target_rows` reads the target rows of its path.
+
 ``casadi`` is an optional dependency (the ``peers`` extra): it is imported when an
 object is built, never at module import.
 """
@@ -39,12 +43,35 @@ import math
 import time
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.systems.helicopter import design
 
 #: Columns of one target row: NED position (3), NED velocity (3), desired yaw (1).
 TARGET_WIDTH = 7
+
+
+def check_scenario(sc) -> None:
+    """``ValueError`` unless scenario ``sc`` is one this NMPC models: its model a
+    :class:`~mpnc_jax.systems.helicopter.plant.HelicopterPlant` (the 6DOF design model's
+    parameters, ``B_r``, trim attitude) and its task a
+    :class:`~mpnc_jax.systems.helicopter.path.PathTask` (the target rows)."""
+    from mpnc_jax.systems.helicopter.path import PathTask
+    from mpnc_jax.systems.helicopter.plant import HelicopterPlant
+
+    if not isinstance(sc.model, HelicopterPlant) or not isinstance(sc.task, PathTask):
+        raise ValueError(f"CasadiNMPC models the helicopter's 6DOF design model on its test path; scenario "
+                         f"{sc.name!r} has a {type(sc.model).__name__} model and a {type(sc.task).__name__} task")
+
+
+def target_rows(task, k, horizon: int) -> jax.Array:
+    """``(horizon + 1, TARGET_WIDTH)`` target rows of a ``PathTask`` for samples ``k .. k + horizon``:
+    NED position (ft), NED velocity (ft/s), desired yaw (rad) at ``t = sample * task.dt`` (jittable)."""
+    t = (k + jnp.arange(int(horizon) + 1)) * task.dt
+    pos, vel, psi = jax.vmap(task.path.target)(t)
+    return jnp.concatenate([pos, vel, psi[:, None]], axis=1)
 
 
 def _casadi():
@@ -138,8 +165,9 @@ class CasadiNMPC:
     """Multiple-shooting NMPC (see module docstring). Mutable: it holds the warm start.
 
     Args:
-      plant: :class:`mpnc_jax.systems.helicopter.plant.HelicopterPlant` (uses
-        ``params``, ``B_r``, ``dt``, ``u_trim``, ``u_limits``, ``trim_attitude``).
+      plant: :class:`mpnc_jax.systems.helicopter.plant.HelicopterPlant`, the scenario's
+        model (uses ``params``, ``B_r``, ``dt``, ``u_trim``, the box ``u_min``/``u_max``,
+        ``trim_attitude``).
       weights: :class:`mpnc_jax.mpnc.cost.CostWeights` (``Q``, ``R``; ``R_sat`` is
         not needed: the bounds are hard).
       horizon: shooting intervals N (paper: 25).
@@ -159,7 +187,8 @@ class CasadiNMPC:
         Q = np.asarray(weights.Q, dtype=float)
         R = np.asarray(weights.R, dtype=float)
         u_trim = np.asarray(plant.u_trim, dtype=float)
-        lim = np.asarray(plant.u_limits, dtype=float)
+        u_min = np.asarray(plant.u_min, dtype=float)
+        u_max = np.asarray(plant.u_max, dtype=float)
         theta_trim, phi_trim = (float(a) for a in np.asarray(plant.trim_attitude))
         f = casadi_dynamics(plant.params, plant.B_r)
         F = rk4_map(f, float(plant.dt), substeps)
@@ -186,8 +215,8 @@ class CasadiNMPC:
         opts.update(ipopt_options or {})
         self._solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self._n_xvars = nx * (N + 1)
-        lbu = np.tile(-lim - u_trim, N)
-        ubu = np.tile(lim - u_trim, N)
+        lbu = np.tile(u_min - u_trim, N)
+        ubu = np.tile(u_max - u_trim, N)
         self._lbw = np.concatenate([np.full(self._n_xvars, -np.inf), lbu])
         self._ubw = np.concatenate([np.full(self._n_xvars, np.inf), ubu])
         self._ng = nx * (N + 1)
