@@ -393,3 +393,49 @@ def jaxpr_flops(jaxpr, *, while_trips: float = 1.0) -> dict[str, float]:
                 sub = jaxpr_flops(sub_j, while_trips=while_trips)
                 fl, tr, wh = fl + sub["flops"], tr + sub["transcendentals"], wh + sub["while_executions"]
     return {"flops": fl, "transcendentals": tr, "while_executions": wh}
+
+
+# --------------------------------------------------------------------------- systems
+
+
+def add_system_options(p, *, speed: bool = True):
+    """``--system NAME`` (default helicopter; any name of :func:`mpnc_jax.registry.names`
+    or ``module:attribute``) and, with ``speed``, ``--speed V`` (the task's target speed,
+    default the system's own; only for systems with a speed parameter)."""
+    p.add_argument("--system", default="helicopter", metavar="NAME",
+                   help="system from the registry (default helicopter; mpnc_jax.registry.names(), "
+                        "or module:attribute)")
+    if speed:
+        p.add_argument("--speed", type=float, default=None, metavar="V",
+                       help="target speed of the system's task (default: the system's default; only for "
+                            "systems with a speed parameter)")
+    return p
+
+
+def load_scenario(system: str = "helicopter", speed: float | None = None):
+    """``(System, Scenario, settings)`` for a ``--system`` name: the registry's system, its
+    scenario at ``speed`` (its default when None) and the row settings that identify it
+    (``system``, ``speed``, ``speed_units``; speed None for a system without one)."""
+    from mpnc_jax import registry
+
+    sysm = registry.get(system)
+    sc = sysm.build(speed=speed)
+    if sysm.speed is None:
+        settings = {"system": sysm.name, "speed": None, "speed_units": None}
+    else:
+        v = sysm.speed.check(sysm.speed.default if speed is None else speed)
+        settings = {"system": sysm.name, "speed": v, "speed_units": sysm.speed.units}
+    return sysm, sc, settings
+
+
+def describe_system(settings: dict) -> str:
+    """``helicopter at 20 ft/s`` / ``pendulum`` for notes."""
+    s = settings["system"]
+    return f"{s} at {settings['speed']:g} {settings['speed_units']}" if settings.get("speed") is not None else s
+
+
+def tolerated_errors(weights) -> np.ndarray:
+    """Per-component tolerated error ``e_max = 1 / sqrt(Q_ii)`` (Bryson's rule read back;
+    the helicopter's ``E_MAX`` at its default weights), ones where ``Q_ii <= 0``."""
+    q = np.diag(np.asarray(weights.Q, dtype=float))
+    return np.where(q > 0, 1.0 / np.sqrt(np.where(q > 0, q, 1.0)), 1.0)

@@ -39,42 +39,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-try:
-    from benchmarks._common import RowStore
-except ImportError:  # older _common without resumable rows: run each row, store nothing
-    class RowStore:  # noqa: D101 - minimal stand-in with the same run() contract
-        def __init__(self, out, name, **_):
-            del out, name
-
-        def run(self, key, settings, fn):
-            t0 = time.perf_counter()
-            try:
-                row, status = {"key": key, **settings, **fn()}, "ok"
-            except Exception as exc:  # noqa: BLE001 - one failed row must not stop the benchmark
-                row, status = {"key": key, **settings, "error": f"{type(exc).__name__}: {exc}"}, "error"
-            row.update(status=status, row_seconds=time.perf_counter() - t0)
-            return row
-
-        def close(self):
-            pass
+from benchmarks._common import RowStore, add_system_options, describe_system, load_scenario, tolerated_errors
 
 QUICK_STEPS = 100
 QUICK_EPOCHS = 2
 #: Tolerance of the python-control vs mpnc_jax SDRE trajectory check: max over the
-#: compared samples of |x_pc - x_jax| / E_MAX (each controller-state component
-#: divided by its tolerated error, scenarios.E_MAX). Both loops solve the same DARE
+#: compared samples of |x_pc - x_jax| / e_max (each controller-state component
+#: divided by its tolerated error 1 / sqrt(Q_ii), the helicopter's E_MAX). Both loops solve the same DARE
 #: (scipy/slycot vs the SDA solver, agreeing to ~1e-12 relative) from identical
 #: states, so the difference is rounding amplified by the closed loop.
 MATCH_TOL = 1e-8
 MATCH_SAMPLES = 100
-#: Delta-bar-delta rates for the shooting ablation at ``default_weights()`` (control
-#: change in rad per unit of cost gradient). Chosen by a sweep over one 25-sample
+#: Delta-bar-delta rates for the shooting ablation of the helicopter at its
+#: ``default_weights()`` (control change in rad per unit of cost gradient). Chosen by a sweep over one 25-sample
 #: horizon (10 epochs, level-1 gradient) at samples 0, 40, 80, 100 of an SDRE flight,
 #: from zero controls and from the SDRE's controls: initial rates 1e-6 / 2e-6 / 3e-6
 #: lowered every horizon cost (e.g. 998 -> 531 / 478 / 483 at sample 40 from zero),
 #: 5e-6 raised or blew up the cost at 5 of 8, 1e-5 and above at all; 2e-6 with the rate capped
 #: at 4e-6 keeps a factor of about 1.25 from the first divergent setting.
+#: Other systems: :func:`shooting_optimizer` scales these by the ratio of the system's
+#: default MPNC rate (:func:`mpnc_jax.scenario.default_optimizer`) to the helicopter's
+#: measured one, ``HELICOPTER_DBD["learning_rate"]`` (both come from the cost's curvature).
 SHOOTING_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=4e-6)
+#: Systems whose shooting rates were measured (the others are scaled, see above).
+SHOOTING_MEASURED = {"helicopter": SHOOTING_DBD}
 
 
 # --------------------------------------------------------------------------- shared loop pieces
@@ -83,10 +71,10 @@ SHOOTING_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate
 class _LoopFns:
     """Jitted pieces a Python-loop flight needs, built once per scenario.
 
-    ``sdc = jax.jit(plant.sdc)``, ``step = jax.jit(plant.step)`` (the same functions
-    mpnc_jax's controllers and flights use), ``measure(s, k) -> (x, e)``,
-    ``score(s_next, k, e, u) -> (stage cost, crash code)`` and
-    ``targets(k) -> (N + 1, 7)`` target rows for the NMPC.
+    ``sdc = jax.jit(model.sdc)``, ``step = jax.jit(truth.step)`` (the same functions
+    mpnc_jax's controllers and flights use), ``measure(s, k) -> (x, e)`` (the
+    controller's observation of the truth state ``s``: ``model.observe(truth.measure(s))``
+    and the task's tracking error), ``score(s_next, k, e, u) -> (stage cost, crash code)``.
     """
 
     _cache: dict = {}
@@ -94,18 +82,18 @@ class _LoopFns:
     def __init__(self, sc):
         from mpnc_jax.mpnc.cost import stage_cost
 
-        plant, task, w, mon = sc.plant, sc.task, sc.weights, sc.monitor
-        self.sdc = jax.jit(plant.sdc)
-        self.step = jax.jit(plant.step)
+        model, truth, task, w, mon = sc.model, sc.truth, sc.task, sc.weights, sc.monitor
+        self.sdc = jax.jit(model.sdc)
+        self.step = jax.jit(truth.step)
 
         def measure(s, k):
-            x = plant.observe(s)
+            x = model.observe(truth.measure(s))
             return x, task.tracking_error(x, k)
 
         def score(s_next, k, e, u):
-            x_next = plant.observe(s_next)
+            x_next = model.observe(truth.measure(s_next))
             e_next = task.tracking_error(x_next, k + 1)
-            return stage_cost(plant, w, e, u), mon.check(s_next, x_next, e_next)
+            return stage_cost(model, w, e, u), mon.check(s_next, x_next, e_next)
 
         self.measure = jax.jit(measure)
         self.score = jax.jit(score)
@@ -128,16 +116,18 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
     ``warmup()`` (optional) runs before timing (compiles).
 
     Returns cost, crash fields, wall seconds, per-sample seconds (median, p95), policy
-    seconds per call (median, p95), the trajectory ``x (n, 12)``, errors ``e (n, 12)``, ``u (n, 4)`` and the
-    policy infos.
+    seconds per call (median, p95), the trajectory ``x (n, n_x)``, errors ``e (n, n_x)``, ``u (n, n_u)`` and the
+    policy infos. Crash reasons are the scenario monitor's (``monitor.reasons``).
     """
     from mpnc_jax.systems.envelope import CRASH_REASONS
 
+    reasons = getattr(sc.monitor, "reasons", CRASH_REASONS)
     f = _LoopFns.get(sc)
     s = sc.s0
+    n_u = sc.model.n_u
     # compile the jitted pieces outside the timed loop
     x, e = f.measure(s, 0)
-    jax.block_until_ready(f.score(f.step(s, jnp.zeros(sc.plant.n_u)), 0, e, jnp.zeros(sc.plant.n_u)))
+    jax.block_until_ready(f.score(f.step(s, jnp.zeros(n_u)), 0, e, jnp.zeros(n_u)))
     jax.block_until_ready(f.sdc(x))
     if warmup is not None:
         warmup()
@@ -166,12 +156,12 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
             code, crash_step = cd, k + 1
             break
     wall = time.perf_counter() - t_start
-    dt = float(sc.plant.dt)
+    dt = float(sc.model.dt)
     return {
         "cost": cost,
         "crashed": code != 0,
         "crash_code": code,
-        "crash_reason": CRASH_REASONS[code] if code else None,
+        "crash_reason": (reasons[code] if code < len(reasons) else f"code {code}") if code else None,
         "crash_time_s": crash_step * dt if code else None,
         "scored_steps": len(xs),
         "wall_seconds": wall,
@@ -193,33 +183,30 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
                                n_compare: int = MATCH_SAMPLES, tol: float = MATCH_TOL, x_scale=None) -> dict:
     """The SDRE flight as a python-control user writes it today.
 
-    Every sample: ``Phi, Gamma = jax.jit(plant.sdc)(x)`` (the same jitted design model
+    Every sample: ``Phi, Gamma = jax.jit(model.sdc)(x)`` (the same jitted design model
     as mpnc_jax's :class:`SDREController`), ``K, _, _ = control.dlqr(Phi, Gamma, Q, R)``,
-    ``u = -K e`` with the task's tracking error, then ``jax.jit(plant.step)`` (the same
-    truth step). Where ``dlqr`` raises (no stabilizing solution) the scenario's hover
-    LQ gain is used, as the SDREController's ``fallback_K``; counted in
-    ``dlqr_failures``.
+    ``u = -K e`` with the task's tracking error, then ``jax.jit(truth.step)`` (the same
+    truth step). Where ``dlqr`` raises (no stabilizing solution) the scenario's LQ
+    gain is used, as the SDREController's fallback; counted in ``dlqr_failures``.
 
     Args:
-      sc: :class:`mpnc_jax.systems.helicopter.scenario.HelicopterScenario`.
+      sc: a :class:`mpnc_jax.scenario.Scenario` (any system).
       n_steps: samples to fly (default ``sc.n_steps``).
       reference: optional mpnc_jax SDRE flight (a ``FlightResult`` or its ``records``)
         to check the trajectory against over the first ``n_compare`` samples.
       tol: the check passes when ``max |x_pc - x_jax| / x_scale <= tol``.
-      x_scale: (n_x,) per-component scale of the check; default ``scenarios.E_MAX``
-        (the helicopter's tolerated errors) when ``n_x == 12``, else ones.
+      x_scale: (n_x,) per-component scale of the check; default the tolerated errors
+        ``1 / sqrt(Q_ii)`` of the scenario's weights (the helicopter's ``E_MAX``).
 
     Returns a dict: ``cost``, ``crashed``, ``crash_code``, ``crash_reason``,
     ``crash_time_s``, ``scored_steps``, ``wall_seconds``, ``per_step_seconds`` (median,
     one whole loop iteration), ``per_step_p95_seconds``, ``dlqr_seconds`` (median per
     call), ``dlqr_fraction`` (share of the loop's wall time in ``dlqr``),
-    ``dlqr_failures``, ``x (n, 12)``, ``u (n, 4)``; with ``reference`` also
+    ``dlqr_failures``, ``x (n, n_x)``, ``u (n, n_u)``; with ``reference`` also
     ``match_samples``, ``match_max_scaled_dx``, ``match_max_du_rad``, ``match_tol``,
     ``match_ok``. Raises ImportError when python-control is not installed.
     """
     import control
-
-    from mpnc_jax.systems.helicopter.scenario import E_MAX
 
     n = sc.n_steps if n_steps is None else int(n_steps)
     f = _LoopFns.get(sc)
@@ -241,7 +228,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
         stats["dlqr"].append(time.perf_counter() - t0)
         return -K @ e, {}
 
-    x0 = np.asarray(sc.plant.observe(sc.s0))
+    x0 = np.asarray(sc.x0)
 
     def warmup():
         Phi, Gamma = f.sdc(jnp.asarray(x0))
@@ -256,7 +243,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
         recs = getattr(reference, "records", reference)
         m = min(n_compare, out["x"].shape[0], int(np.sum(np.asarray(recs.scored))))
         if x_scale is None:
-            x_scale = E_MAX if out["x"].shape[1] == len(E_MAX) else np.ones(out["x"].shape[1])
+            x_scale = tolerated_errors(sc.weights)
         dx = np.abs(out["x"][:m] - np.asarray(recs.x)[:m]) / np.asarray(x_scale)
         du = np.abs(out["u"][:m] - np.asarray(recs.u)[:m])
         out.update(match_samples=m, match_max_scaled_dx=float(dx.max()), match_max_du_rad=float(du.max()),
@@ -275,38 +262,35 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     per-sample update; IPOPT measures CPU time of the process). Solved every sample
     from the measured controller state with the target rows of
     samples ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution
-    at the measured state (mpnc_jax's jitted ``sdre_gain``). Returns the
+    at the measured state (the scenario's SDRE design object, jitted). Returns the
     :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
     ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
     (solves not reporting success) and ``statuses`` (count per IPOPT return status).
-    Raises ImportError when casadi is not installed.
+    Raises ImportError when casadi is not installed and ValueError for a scenario the
+    NMPC cannot model (:func:`mpnc_jax.baselines.nmpc_casadi.check_scenario`: the
+    helicopter only).
     """
-    from mpnc_jax.baselines.nmpc_casadi import CasadiNMPC
-    from mpnc_jax.control.sdre import sdre_gain
+    from mpnc_jax.baselines.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
+    from mpnc_jax.scenario import sdre_design
 
+    check_scenario(sc)
     n = sc.n_steps if n_steps is None else int(n_steps)
-    max_cpu_time = float(sc.plant.dt) if max_cpu_time is None else float(max_cpu_time)
+    max_cpu_time = float(sc.model.dt) if max_cpu_time is None else float(max_cpu_time)
     t0 = time.perf_counter()
-    nmpc = CasadiNMPC(sc.plant, sc.weights, horizon=horizon, max_iter=max_iter, max_cpu_time=max_cpu_time,
+    nmpc = CasadiNMPC(sc.model, sc.weights, horizon=horizon, max_iter=max_iter, max_cpu_time=max_cpu_time,
                       substeps=substeps)
     build_s = time.perf_counter() - t0
-    path, dt, N = sc.task.path, float(sc.plant.dt), int(horizon)
-
-    @jax.jit
-    def targets(k):
-        t = (k + jnp.arange(N + 1)) * dt
-        pos, vel, psi = jax.vmap(path.target)(t)
-        return jnp.concatenate([pos, vel, psi[:, None]], axis=1)
-
-    P_of = jax.jit(lambda x: sdre_gain(sc.plant.sdc, x, sc.weights.Q, sc.weights.R, discrete=True,
-                                       fallback_K=sc.lq_gain).P)
+    N = int(horizon)
+    targets = jax.jit(lambda k: target_rows(sc.task, k, N))
+    design = sdre_design(sc)
+    P_of = jax.jit(lambda x: design.gain(sc.model.sdc, x).P)
 
     def policy(s, x, e, k):
         T = np.asarray(targets(k))
         P = np.asarray(P_of(jnp.asarray(x)))
         return nmpc.solve(x, T, P)
 
-    x0 = np.asarray(sc.plant.observe(sc.s0))
+    x0 = np.asarray(sc.x0)
 
     def warmup():
         jax.block_until_ready(targets(0))
@@ -328,23 +312,39 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
 # --------------------------------------------------------------------------- toolkit flights
 
 
-def shooting_optimizer():
-    from mpnc_jax.mpnc.optim import delta_bar_delta
+def shooting_optimizer(sc, horizon: int = 25):
+    """Delta-bar-delta for the shooting ablation: the measured :data:`SHOOTING_DBD` for the
+    systems in :data:`SHOOTING_MEASURED`, else those rates scaled to the scenario's cost
+    (see :data:`SHOOTING_DBD`)."""
+    from mpnc_jax.mpnc.optim import Optimizer
+    from mpnc_jax.scenario import default_optimizer
+    from mpnc_jax.systems.helicopter.scenario import HELICOPTER_DBD
 
-    return delta_bar_delta(**SHOOTING_DBD)
+    if sc.name in SHOOTING_MEASURED:
+        return Optimizer("delta_bar_delta", dict(SHOOTING_MEASURED[sc.name]))
+    lr = default_optimizer(sc.model, sc.weights, horizon).hyperparams["learning_rate"]
+    return Optimizer("delta_bar_delta", dict(SHOOTING_DBD)).scaled(lr / HELICOPTER_DBD["learning_rate"])
+
+
+def mpnc_optimizer(sc, horizon: int = 25):
+    """The MPNC optimizer the scenario's controllers get by default (its plant package's,
+    else :func:`mpnc_jax.scenario.default_optimizer`)."""
+    from mpnc_jax.scenario import default_optimizer
+
+    return sc.optimizer if sc.optimizer is not None else default_optimizer(sc.model, sc.weights, horizon)
 
 
 def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> dict:
     """Fly a toolkit controller with :func:`mpnc_jax.flight.fly`; metrics + timings."""
     from mpnc_jax.flight import fly, flight_metrics
-    from mpnc_jax.systems.helicopter.scenario import flight_spec
+    from mpnc_jax.scenario import flight_spec
 
-    spec = flight_spec(sc, controller).replace(n_steps=int(n_steps))
+    spec = flight_spec(sc, controller, int(n_steps))
     key = jax.random.PRNGKey(0) if key is None else key
     res = fly(spec, sc.s0, key, progress=False, jit_whole=not chunked)
-    m = flight_metrics(res.records, res.final, float(sc.plant.dt), sc.plant.u_limits)
-    out = {k: m[k] for k in ("cost", "crashed", "crash_code", "crash_reason", "crash_time_s", "scored_steps",
-                             "rms_position_error_ft")}
+    m = flight_metrics(res.records, res.final, spec)
+    out = {k: m.get(k) for k in ("cost", "crashed", "crash_code", "crash_reason", "crash_time_s", "scored_steps",
+                                 "rms_position_error", "position_units")}
     out["wall_seconds"] = res.wall_seconds
     out["compile_seconds"] = res.compile_seconds
     out["compute_per_sample_ms"] = 1e3 * res.wall_seconds / n_steps
@@ -365,16 +365,29 @@ def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> 
     return out, res
 
 
-def _loop_row(r: dict) -> dict:
-    """Table row of a :func:`python_loop_flight` result."""
+def _loop_row(r: dict, task) -> dict:
+    """Table row of a :func:`python_loop_flight` result (position error where ``task``
+    declares ``position_index``, in its ``position_units``)."""
     row = {k: r[k] for k in ("cost", "crashed", "crash_code", "crash_reason", "crash_time_s", "scored_steps")}
-    row["rms_position_error_ft"] = float(np.sqrt(np.mean(np.sum(r["e"][:, 9:12] ** 2, axis=1))))
+    if task.position_index is not None:
+        pe = r["e"][:, np.asarray(task.position_index)]
+        row["rms_position_error"] = float(np.sqrt(np.mean(np.sum(pe ** 2, axis=1))))
+        row["position_units"] = task.position_units
     row["wall_seconds"] = r["wall_seconds"]
     row["compute_per_sample_ms"] = 1e3 * r["wall_seconds"] / max(r["scored_steps"], 1)
     row["update_median_ms"] = 1e3 * r["policy_seconds"]
     row["update_p95_ms"] = 1e3 * r["policy_p95_seconds"]
     row["updates"] = r["scored_steps"]
     return row
+
+
+def _nmpc_applies(sc, check) -> str | None:
+    """Why the CasADi NMPC row does not apply to ``sc`` (None when it does)."""
+    try:
+        check(sc)
+    except ValueError as exc:
+        return f"skipped: helicopter only ({exc})"
+    return None
 
 
 def _missing(module: str, exc: Exception) -> dict:
@@ -385,6 +398,7 @@ def _missing(module: str, exc: Exception) -> dict:
 def options(quick: bool = False) -> argparse.ArgumentParser:
     """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks peers", add_help=False)
+    add_system_options(ap)
     ap.add_argument("--steps", type=int, default=None,
                     help=f"samples to fly (default: the whole path; quick {QUICK_STEPS})")
     ap.add_argument("--epochs", type=int, default=None, help=f"MPNC epochs (default 10; quick {QUICK_EPOCHS})")
@@ -393,37 +407,46 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     return ap
 
 
-def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
+def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     """Run the peer comparison; ``out`` (from ``--out``) makes rows resumable (``peers.jsonl``).
 
-    Options (after the name): ``--steps N`` (samples to fly, default all or
+    Options (after the name): ``--system NAME``, ``--speed V`` (default the helicopter at
+    20 ft/s; the NMPC row only there), ``--steps N`` (samples to fly, default all or
     ``QUICK_STEPS`` with ``--quick``), ``--epochs E``, ``--only a,b`` (row keys:
     sdre-jax, sdre-control, mpnc, nmpc, pure-net, pure-net-slow (full mode only
     unless named), shooting; ``shooting-exact``, the shooting ablation with the exact
     gradient, runs only when named here).
     """
-    from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient, ShootingMPC
-    from mpnc_jax.mpnc.optim import delta_bar_delta
-    from mpnc_jax.systems.helicopter.scenario import HELICOPTER_DBD, helicopter_mpnc, helicopter_scenario, make_controller
+    from mpnc_jax.baselines.nmpc_casadi import check_scenario
+    from mpnc_jax.baselines.shooting import ShootingMPC
+    from mpnc_jax.mpnc.jacobians import Exact, SDCJacobian
+    from mpnc_jax.scenario import make_controller, mpnc_controller
 
     opts = options(quick).parse_args(list(argv or []))
 
     t0 = time.perf_counter()
-    sc = helicopter_scenario(20.0)
+    _, sc, sys_settings = load_scenario(opts.system, opts.speed)
     setup_s = time.perf_counter() - t0
+    dt = float(sc.model.dt)
     n = opts.steps or (min(QUICK_STEPS, sc.n_steps) if quick else sc.n_steps)
     epochs = opts.epochs or (QUICK_EPOCHS if quick else 10)
     only = set(opts.only.split(",")) if opts.only else None
     store = RowStore(out, "peers")
-    base = {"speed_ftps": 20.0, "samples": n, "horizon": 25, "update": 5, "epochs": epochs}
+    base = {**sys_settings, "samples": n, "horizon": 25, "update": 5, "epochs": epochs}
+    sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
     rows: list[dict] = []
     held: dict[str, Any] = {}
 
     def want(key):
         return only is None or key in only
 
-    def add(name, settings, fn, needs: str | None = None):
-        """Run (or resume) one row; a missing peer package gives a skipped row, not stored."""
+    def add(name, settings, fn, needs: str | None = None, applies: Callable[[], str | None] | None = None):
+        """Run (or resume) one row; a missing peer package gives a skipped row, not stored, and so
+        does a row that does not apply to this system (``applies()`` returns why not)."""
+        why = applies() if applies is not None else None
+        if why:
+            rows.append({"row": name, **settings, "cost": "skipped", "skipped": why, "status": "skipped"})
+            return
         if needs is not None:
             try:
                 importlib.import_module(needs)
@@ -431,7 +454,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
                 rows.append({"row": name, **settings, **_missing(needs, exc), "status": "skipped"})
                 return
         # row keys carry samples and epochs: quick and full rows in one --out never mix on resume
-        rows.append(store.run(f"{name}:n{n}:e{epochs}", {"row": name, **settings}, fn))
+        rows.append(store.run(f"{name}:n{n}:e{epochs}:{sys_key}", {"row": name, **settings}, fn))
 
     # ---- SDRE: mpnc_jax vs python-control
     def sdre_jax():
@@ -449,7 +472,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
         if "sdre_res" not in held:   # resumed run: fly the reference again for the match check
             held["sdre_res"] = toolkit_flight(sc, make_controller("sdre", sc), n, chunked=False)[1]
         r = python_control_sdre_flight(sc, n, reference=held["sdre_res"])
-        row = _loop_row(r)
+        row = _loop_row(r, sc.task)
         row.update({k: r[k] for k in ("dlqr_seconds", "dlqr_fraction", "dlqr_failures", "match_samples",
                                       "match_max_scaled_dx", "match_max_du_rad", "match_tol", "match_ok")})
         jax_wall = held["sdre_res"].wall_seconds
@@ -460,13 +483,10 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
         add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **base, "update": 1,
                              "epochs": 0}, sdre_control, needs="control")
 
-    # ---- MPNC level 3, paper settings
-    # one optimizer object for both MPNC rows: it is a static field of the controller,
-    # so sharing it lets the alpha = 1 flight reuse the compiled update (alpha is a leaf)
-    mpnc_opt = delta_bar_delta(**HELICOPTER_DBD)
-
+    # ---- MPNC level 3, paper settings (the plant package's optimizer: an Optimizer value,
+    # so the alpha = 1 flight reuses the compiled update, alpha being a leaf)
     def mpnc():
-        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, optimizer=mpnc_opt), n, chunked=True)
+        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs), n, chunked=True)
         return r
 
     if want("mpnc"):
@@ -475,7 +495,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     # ---- CasADi NMPC
     def nmpc():
         r = casadi_nmpc_flight(sc, n, horizon=25)
-        row = _loop_row(r)
+        row = _loop_row(r, sc.task)
         row.update({k: r[k] for k in ("build_seconds", "iterations_median", "failures")})
         row["solve_median_ms"] = 1e3 * r["solve_seconds"]
         row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
@@ -484,13 +504,12 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
 
     if want("nmpc"):
         add("nmpc", {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting (6DOF design model)", **base,
-                     "update": 1, "epochs": 0, "ipopt_max_iter": 30, "ipopt_max_cpu_time_s": float(sc.plant.dt),
-                     "rk4_substeps": 1}, nmpc, needs="casadi")
+                     "update": 1, "epochs": 0, "ipopt_max_iter": 30, "ipopt_max_cpu_time_s": dt,
+                     "rk4_substeps": 1}, nmpc, needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
 
     # ---- ablations
     def pure_net():
-        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, alpha=1.0,
-                                                  optimizer=mpnc_opt), n, chunked=True)
+        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0), n, chunked=True)
         return r
 
     if want("pure-net"):
@@ -498,20 +517,20 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
 
     # the paper's rates were chosen with the SDRE term in the loop; without it the first
     # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
-    slow = {k: (v / 10 if k in ("learning_rate", "kappa", "max_rate") else v) for k, v in HELICOPTER_DBD.items()}
+    slow = mpnc_optimizer(sc).scaled(0.1)
 
     def pure_net_slow():
-        r, _ = toolkit_flight(sc, helicopter_mpnc(sc, level="3", epochs=epochs, alpha=1.0,
-                                                  optimizer=delta_bar_delta(**slow)), n, chunked=True)
+        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0, optimizer=slow), n,
+                              chunked=True)
         return r
 
     if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
         add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **base,
-                              "alpha": 1.0, "learning_rate": slow["learning_rate"]}, pure_net_slow)
+                              "alpha": 1.0, "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
 
     def shooting():
-        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, gradient=SDCGradient(),
-                                  optimizer=shooting_optimizer(), fallback_K=sc.lq_gain)
+        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=SDCJacobian(),
+                                  optimizer=shooting_optimizer(sc), fallback_K=sc.lq_gain)
         r, _ = toolkit_flight(sc, ctrl, n, chunked=True)
         return r
 
@@ -519,8 +538,8 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
         add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **base}, shooting)
 
     def shooting_exact():
-        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, gradient=ExactGradient(),
-                                  optimizer=shooting_optimizer(), fallback_K=sc.lq_gain)
+        ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=Exact(),
+                                  optimizer=shooting_optimizer(sc), fallback_K=sc.lq_gain)
         r, _ = toolkit_flight(sc, ctrl, n, chunked=True)
         return r
 
@@ -529,8 +548,8 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     store.close()
 
     by = {r["row"]: r for r in rows}
-    notes = [f"scenario set-up (hover trim + linearization, cached per process) {setup_s:.1f} s; "
-             f"{n} samples of 0.097 s ({n * 0.097:.1f} s of flight); target speed 20 ft/s"]
+    notes = [f"{describe_system(sys_settings)}: scenario set-up (cached per process where the system caches it) "
+             f"{setup_s:.1f} s; {n} samples of {dt:g} s ({n * dt:.1f} s of flight)"]
     for r in rows:
         if r.get("skipped"):
             notes.append(f"SKIPPED {r['row']}: {r['skipped']}")
@@ -539,7 +558,7 @@ def run(quick: bool = False, out: str | None = None, argv=None) -> dict:
     sc_row = by.get("sdre-control", {})
     if "match_ok" in sc_row:
         notes.append(f"python-control vs mpnc_jax SDRE trajectory over the first {sc_row['match_samples']} samples: "
-                     f"max |dx|/E_MAX = {sc_row['match_max_scaled_dx']:.2e} (tol {sc_row['match_tol']:.0e}, "
+                     f"max |dx|/e_max = {sc_row['match_max_scaled_dx']:.2e} (tol {sc_row['match_tol']:.0e}, "
                      f"{'ok' if sc_row['match_ok'] else 'FAILED'}), max |du| = {sc_row['match_max_du_rad']:.2e} rad; "
                      f"dlqr {1e3 * sc_row['dlqr_seconds']:.2f} ms per call, {100 * sc_row['dlqr_fraction']:.0f}% "
                      f"of the loop, {sc_row['dlqr_failures']} fallbacks")
