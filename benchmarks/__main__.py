@@ -4,7 +4,9 @@ Each benchmark is a module with ``run(quick, out, argv) -> dict`` returning
 ``{"rows": [...], "columns": [...], "notes": [...]}`` and, where it has options of
 its own, ``options(quick) -> argparse.ArgumentParser``. The dispatcher adds the
 machine info, prints a markdown table and, with ``--out``, writes JSON + CSV.
-``python -m benchmarks NAME --help`` says what NAME measures and lists its options.
+``python -m benchmarks NAME --help`` says what NAME measures and lists its options;
+``flight``, ``mpnc``, ``levels``, ``grid``, ``peers`` and ``montecarlo`` take ``--system NAME``
+(a system of :mod:`mpnc_jax.registry`; default helicopter).
 Register new benchmarks in ``REGISTRY`` (name -> module path).
 """
 from __future__ import annotations

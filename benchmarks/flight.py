@@ -1,22 +1,23 @@
 """Flight benchmark (issue 3, item 9): truth-model step, one SDRE flight, a vmapped batch, the peer.
 
-Measured in one process, on the paper's test path at 20 ft/s (450 samples of 0.097 s):
+Measured in one process, on a registered system's scenario (``--system NAME``; default
+the helicopter on the paper's test path at 20 ft/s, 450 samples of 0.097 s):
 
-* truth step: ``jax.jit(plant.step)`` (26 states, 2 RK4 substeps), median per call
+* truth step: ``jax.jit(truth.step)`` (helicopter: 26 states, 2 RK4 substeps), median per call
   over many calls (dispatch overhead included; it is what a Python loop pays);
 * one SDRE flight: :func:`mpnc_jax.flight.fly` with the whole flight as one compiled
   ``lax.scan`` (``jit_whole``); compile time from the first call, run time the
   median of later calls (compiled program reused);
 * a vmapped batch of ``B`` flights (64; 8 in quick mode): the same SDRE controller
   (designed on the nominal plant) flying truth plants whose mass is perturbed
-  uniformly in +-10% (nominal inertia), one vmapped program sharded over all devices
+  uniformly in +-10% (nominal inertia; a plant without a mass: initial states perturbed
+  by 1e-3), one vmapped program sharded over all devices
   (:func:`mpnc_jax.sharding.batch_map`; on one CPU device a plain ``jit(vmap)``;
   ``python -m benchmarks flight --cpu-devices 2`` splits it over two CPU devices, one
   per core); per-flight cost = batch time / B, against the single flight;
-* the python-control peer: ``benchmarks.peers.python_control_sdre_flight(sc)`` if
-  that module provides it (written by the peers benchmark), the same SDRE flight
-  as a Python loop calling ``control.dlqr`` each step around our jitted step;
-  skipped with a note otherwise;
+* the python-control peer: ``benchmarks.peers.python_control_sdre_flight(sc)``, the
+  same SDRE flight as a Python loop calling ``control.dlqr`` each step around our
+  jitted step; skipped with a note when python-control is not installed;
 * context rows: the same single flight and batch with the constant-gain LQ
   controller (no SDC evaluation, no Riccati solve), and a note with what the SDRE
   adds per sample, single and batched, and the batch ratio the SDRE flight could
@@ -27,7 +28,8 @@ Measured in one process, on the paper's test path at 20 ft/s (450 samples of 0.0
 Goals (issue 3): one SDRE flight < 0.25 s; >= 5x faster than the python-control
 loop; vmapped batch >= 10x cheaper per flight than a single flight.
 
-Options: ``--steps N`` (fly the first N samples), ``--batch B``, ``--repeats R``.
+Options: ``--system NAME``, ``--speed V``, ``--steps N`` (fly the first N samples),
+``--batch B``, ``--repeats R``.
 """
 from __future__ import annotations
 
@@ -39,20 +41,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._common import RowStore, peak_rss_mb, time_fn, xla_cost, xla_memory_mb
+from benchmarks._common import (RowStore, add_system_options, describe_system, load_scenario, peak_rss_mb,
+                                time_fn, xla_cost, xla_memory_mb)
 
 
 def _spec(sc, steps, controller="sdre"):
-    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
+    from mpnc_jax.scenario import flight_spec, make_controller
 
-    spec = flight_spec(sc, make_controller(controller, sc))
-    if steps is not None:
-        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
-    return spec
+    return flight_spec(sc, make_controller(controller, sc), None if steps is None else min(int(steps), sc.n_steps))
 
 
 def step_row(sc, number: int, repeats: int) -> dict:
-    p = sc.plant
+    p = sc.truth
     u0 = jnp.zeros(p.n_u, sc.s0.dtype)
     step = jax.jit(p.step)
     t = time_fn(step, sc.s0, u0, repeats=repeats, number=number)
@@ -64,87 +64,110 @@ def step_row(sc, number: int, repeats: int) -> dict:
 
 
 def single_row(sc, steps, repeats: int, controller="sdre") -> dict:
+    from mpnc_jax.compile import aot
     from mpnc_jax.flight import flight_metrics, fly, fly_scan_jit
 
     spec = _spec(sc, steps, controller)
     first = fly(spec, sc.s0)
     runs = [fly(spec, sc.s0).wall_seconds for _ in range(repeats)]
-    m = flight_metrics(first.records, first.final, sc.plant.dt, sc.plant.u_limits)
-    compiled = fly_scan_jit.lower(spec, sc.s0, jax.random.PRNGKey(0)).compile()   # fly's cached program
+    m = flight_metrics(first.records, first.final, spec)
+    compiled, _ = aot(fly_scan_jit, spec, sc.s0, jax.random.PRNGKey(0))   # fly's executable (nothing recompiles)
     med = statistics.median(runs)
     return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": first.compile_seconds,
             "per_flight_s": med, "n_steps": spec.n_steps, "cost": m["cost"], "crashed": m["crashed"],
             "xla_mem_mb": xla_memory_mb(compiled).get("total_mb", float("nan")),
-            "real_time_factor": spec.n_steps * sc.plant.dt / med}
+            "real_time_factor": spec.n_steps * float(sc.model.dt) / med}
+
+
+def nominal_mass(truth):
+    """The truth plant's mass (a leaf ``params.mass`` or ``mass``), or None if it has none."""
+    params = getattr(truth, "params", None)
+    if params is not None and hasattr(params, "mass"):
+        return float(params.mass)
+    if hasattr(truth, "mass"):
+        return float(truth.mass)
+    return None
+
+
+def with_mass(truth, mass):
+    """``truth`` with its mass (``params.mass`` or ``mass``, see :func:`nominal_mass`) replaced."""
+    params = getattr(truth, "params", None)
+    if params is not None and hasattr(params, "mass"):
+        return truth.replace(params=params.replace(mass=mass))
+    return truth.replace(mass=mass)
 
 
 def _mass_flight(shared, mass):
-    """One flight of ``shared = (spec, s0, key)`` on a truth plant of mass ``mass`` (slug)."""
+    """One flight of ``shared = (spec, s0, key)`` on a truth plant of mass ``mass``."""
     from mpnc_jax.flight import fly_scan
 
     spec, s0, key = shared
-    truth = spec.truth.replace(params=spec.truth.params.replace(mass=mass))
-    recs, _, final = fly_scan(spec.replace(truth=truth), s0, key)
+    recs, _, final = fly_scan(spec.replace(truth=with_mass(spec.truth, mass)), s0, key)
+    return jnp.sum(recs.cost), final.code
+
+
+def _offset_flight(shared, ds):
+    """One flight of ``shared = (spec, s0, key)`` from the initial truth state ``s0 + ds``."""
+    from mpnc_jax.flight import fly_scan
+
+    spec, s0, key = shared
+    recs, _, final = fly_scan(spec, s0 + ds, key)
     return jnp.sum(recs.cost), final.code
 
 
 def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0, controller="sdre") -> dict:
     """``batch`` flights as one program, vmapped and sharded over all devices
-    (:func:`mpnc_jax.sharding.batch_map`; one device: a plain ``jit(vmap)``)."""
+    (:func:`mpnc_jax.sharding.batch_map`; one device: a plain ``jit(vmap)``).
+
+    The truth plants' mass is perturbed uniformly in +-10% (controller designed on the
+    nominal plant); a truth plant without a mass starts instead from initial truth
+    states perturbed by 1e-3 (relative, per component, at least 1e-3 absolute).
+    """
     from mpnc_jax.sharding import batch_map, batch_mesh, compiled_memory
 
     spec = _spec(sc, steps, controller)
     rng = np.random.default_rng(seed)
-    m0 = float(sc.plant.params.mass)
-    masses = m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch))
+    m0 = nominal_mass(sc.truth)
+    if m0 is not None:
+        fn, items, perturbed = _mass_flight, m0 * (1.0 + rng.uniform(-0.1, 0.1, size=batch)), "mass +-10%"
+    else:
+        s0 = np.asarray(sc.s0)
+        items = rng.uniform(-1e-3, 1e-3, size=(batch, s0.size)) * np.maximum(np.abs(s0), 1.0)
+        fn, perturbed = _offset_flight, "initial state +-1e-3"
     shared = (spec, sc.s0, jax.random.PRNGKey(0))
 
     t0 = time.perf_counter()
-    jax.block_until_ready(batch_map(_mass_flight, shared, masses))   # compile + first run
+    jax.block_until_ready(batch_map(fn, shared, items))   # compile + first run
     first = time.perf_counter() - t0
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        costs, codes = jax.block_until_ready(batch_map(_mass_flight, shared, masses))
+        costs, codes = jax.block_until_ready(batch_map(fn, shared, items))
         runs.append(time.perf_counter() - t0)
     med = statistics.median(runs)
     codes = np.asarray(codes)
-    mem = compiled_memory(_mass_flight, shared, masses) or {}
+    mem = compiled_memory(fn, shared, items) or {}
     return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": max(first - med, 0.0),
             "per_flight_s": med / batch, "batch": batch, "n_steps": spec.n_steps, "devices": batch_mesh().devices.size,
             "cost": float(np.median(np.asarray(costs))), "crashed_count": int((codes != 0).sum()),
-            "xla_mem_mb": sum(mem.values()) / 2 ** 20 if mem else float("nan")}
+            "xla_mem_mb": sum(mem.values()) / 2 ** 20 if mem else float("nan"), "perturbed": perturbed}
 
 
 def peer_row(sc, steps) -> dict:
-    """The python-control loop from ``benchmarks.peers`` (ImportError if absent)."""
-    import inspect
+    """The python-control loop of :func:`benchmarks.peers.python_control_sdre_flight`
+    (ImportError when python-control is not installed)."""
+    from benchmarks.peers import python_control_sdre_flight
 
-    from benchmarks.peers import python_control_sdre_flight  # noqa: PLC0415 - optional peer
-
-    kw = {}
-    params = inspect.signature(python_control_sdre_flight).parameters
-    if "steps" in params:
-        kw["steps"] = steps
-    elif "n_steps" in params:
-        kw["n_steps"] = steps
-    res = python_control_sdre_flight(sc, **kw)
-    if isinstance(res, dict):
-        wall = next((float(res[k]) for k in ("run_seconds", "wall_seconds", "seconds", "median_s") if k in res), None)
-        if wall is None:
-            raise ValueError(f"python_control_sdre_flight returned no wall time: keys {sorted(res)}")
-        row = {"median_s": wall, "per_flight_s": wall}
-        for k in ("cost", "crashed", "n_steps"):
-            if k in res:
-                row[k] = res[k]
-        return row
-    wall = float(res)
-    return {"median_s": wall, "per_flight_s": wall}
+    res = python_control_sdre_flight(sc, None if steps is None else min(int(steps), sc.n_steps))
+    wall = float(res["wall_seconds"])
+    return {"median_s": wall, "per_flight_s": wall, "cost": res["cost"], "crashed": res["crashed"],
+            "n_steps": res["scored_steps"]}
 
 
 def options(quick: bool = False) -> argparse.ArgumentParser:
     """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
     p = argparse.ArgumentParser(prog="python -m benchmarks flight", add_help=False)
+    add_system_options(p)
     p.add_argument("--steps", type=int, default=20 if quick else None,
                    help="samples per flight (default: the whole path; quick 20)")
     p.add_argument("--batch", type=int, default=8 if quick else 64,
@@ -156,11 +179,11 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = options(quick).parse_args(list(argv or []))
-    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
-
-    sc = helicopter_scenario(20.0)
+    _, sc, sys_settings = load_scenario(a.system, a.speed)
     steps_s = a.steps if a.steps is not None else "all"
-    base = {"speed_ftps": 20.0, "steps": steps_s}
+    base = {**sys_settings, "steps": steps_s}
+    # row keys: the system and samples, so that runs of two systems never mix on resume
+    steps_s = f"{steps_s}|" + "|".join(f"{k}={v}" for k, v in sys_settings.items())
     store = RowStore(out, "flight", progress_desc="flight", total=6)
     number = 20 if quick else 500
     r_step = store.run(f"truth step|{steps_s}", {"task": "truth step jit(plant.step)", **base},
@@ -180,12 +203,11 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
                       lambda: batch_row(sc, a.steps, a.batch, a.repeats, controller="lq"))
     notes = []
     try:
-        import benchmarks.peers as _peers
+        import control  # noqa: F401 - the peer's package
 
-        has_peer = hasattr(_peers, "python_control_sdre_flight")
-        why = "benchmarks.peers has no python_control_sdre_flight"
+        has_peer, why = True, ""
     except ImportError as exc:
-        has_peer, why = False, f"benchmarks.peers not importable ({exc})"
+        has_peer, why = False, f"python-control not installed ({exc}); pip install -e '.[peers]'"
     if has_peer:
         r_peer = store.run(f"peer python-control|{steps_s}",
                            {"task": "python-control loop (control.dlqr per step)", **base},
@@ -206,7 +228,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             r_lqb["ratio"] = r_lq1["median_s"] / r_lqb["per_flight_s"]
             if r_batch.get("status") == "ok":
                 # per flight-sample, what the SDRE adds over LQ (SDC + certified DARE), single and batched
-                n = r_one.get("n_steps") or 450
+                n = r_one.get("n_steps") or sc.n_steps
                 d1 = (one - r_lq1["median_s"]) / n
                 db = (r_batch["per_flight_s"] - r_lqb["per_flight_s"]) / n
                 notes.append(f"SDRE minus LQ per sample: single {d1 * 1e6:.0f} us, batched {db * 1e6:.0f} us per "
@@ -219,15 +241,17 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             r_peer["ratio"], r_peer["goal"], r_peer["met"] = ratio, "peer / ours >= 5", ratio >= 5
     if r_step.get("status") == "ok":
         r_step["median_us"] = r_step["median_s"] * 1e6
-        n = r_one.get("n_steps") or 450
+        n = r_one.get("n_steps") or sc.n_steps
         notes.append(f"truth step {r_step['median_s'] * 1e6:.1f} us per jitted call (dispatch included); "
                      f"x {n} steps = {r_step['median_s'] * n:.3f} s of pure stepping from Python; XLA flops per "
                      f"step {r_step['xla_flops']:.0f} (+{r_step['xla_transcendentals']:.0f} transcendentals).")
     notes += [
-        f"{'QUICK: first ' + str(a.steps) + ' samples only' if quick else 'full test path'}; timings median of "
+        f"{describe_system(sys_settings)}: "
+        f"{'QUICK: first ' + str(a.steps) + ' samples only' if quick else 'the whole task'}; timings median of "
         f"{a.repeats} runs after a compiling one; ratio column: single / per-flight for the batch, peer / ours "
         "for the peer.",
-        f"batch: B={a.batch} truth plants with mass perturbed in +-10% (SDRE designed on the nominal plant).",
+        f"batch: B={a.batch} truth plants, {r_batch.get('perturbed', 'mass +-10%')} (controller designed on the "
+        "nominal plant).",
         f"peak RSS {peak_rss_mb():.0f} MiB; CPU shared with other sessions (load average in each row).",
     ]
     columns = ["task", "status", "median_s", "p95_s", "per_flight_s", "compile_s", "ratio", "goal", "met",

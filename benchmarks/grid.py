@@ -1,12 +1,13 @@
 """Table 2 on our plant: MPNC cost over network size x horizon/update x cost-to-go, level 3.
 
 Grid (the paper's): 50 and 200 hidden neurons x horizon/update 10/2, 25/5, 50/10 x
-with and without the SDRE cost-to-go (eq. 10), 10 epochs per horizon, level 3,
-the 20 ft/s test path; plus the SDRE-alone row. An entry whose flight crashes or
+with and without the SDRE cost-to-go (eq. 10), 10 epochs per horizon, level 3, on a
+registered system (``--system NAME``, default the helicopter on the 20 ft/s test
+path; the paper's costs only there); plus the SDRE-alone row. An entry whose flight crashes or
 leaves the model's envelope is kept and shown as such (reason and time; its cost
 then covers only the samples before the crash), never dropped.
 
-Options: ``--hidden 50,200`` ``--hu 10/2,25/5,50/10`` ``--phi on,off`` ``--epochs E``
+Options: ``--system NAME`` ``--speed V`` ``--hidden 50,200`` ``--hu 10/2,25/5,50/10`` ``--phi on,off`` ``--epochs E``
 ``--steps N`` ``--level L``. Quick mode: 16 neurons, 4/2, both phi settings, 2
 epochs, first 12 samples.
 """
@@ -14,8 +15,8 @@ from __future__ import annotations
 
 import argparse
 
-from benchmarks._common import RowStore
-from benchmarks.mpnc import mpnc_flight, scenario
+from benchmarks._common import RowStore, add_system_options, describe_system, load_scenario
+from benchmarks.mpnc import mpnc_flight
 
 #: The paper's Table 2 (cost; level 3, 10 epochs; None: left the simulator's envelope).
 PAPER_TABLE2 = {
@@ -37,15 +38,14 @@ def _entry(r) -> str:
 
 def sdre_row(sc, steps) -> dict:
     from mpnc_jax.flight import flight_metrics, fly
-    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
+    from mpnc_jax.scenario import flight_spec, make_controller
 
-    spec = flight_spec(sc, make_controller("sdre", sc))
-    if steps is not None:
-        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
+    spec = flight_spec(sc, make_controller("sdre", sc), None if steps is None else min(int(steps), sc.n_steps))
     res = fly(spec, sc.s0)
-    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    m = flight_metrics(res.records, res.final, spec)
     return {"cost": m["cost"], "crashed": m["crashed"], "crash_reason": m["crash_reason"],
-            "crash_time_s": m["crash_time_s"], "rms_position_error_ft": m["rms_position_error_ft"],
+            "crash_time_s": m["crash_time_s"], "rms_position_error": m.get("rms_position_error"),
+            "position_units": m.get("position_units"),
             "control_effort": m["control_effort"], "seconds": res.wall_seconds, "compile_s": res.compile_seconds,
             "n_steps": spec.n_steps}
 
@@ -53,6 +53,7 @@ def sdre_row(sc, steps) -> dict:
 def options(quick: bool = False) -> argparse.ArgumentParser:
     """This benchmark's own options (the dispatcher adds --quick, --out, --cpu-devices)."""
     p = argparse.ArgumentParser(prog="python -m benchmarks grid", add_help=False)
+    add_system_options(p)
     p.add_argument("--hidden", default="16" if quick else "50,200", help="comma list of hidden sizes "
                    "(default 50,200; quick 16)")
     p.add_argument("--hu", default="4/2" if quick else "10/2,25/5,50/10",
@@ -70,17 +71,19 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     hiddens = [int(h) for h in a.hidden.split(",")]
     hus = [tuple(int(v) for v in s.split("/")) for s in a.hu.split(",")]
     phis = [s.strip() == "on" for s in a.phi.split(",")]
-    sc = scenario()
+    _, sc, sys_settings = load_scenario(a.system, a.speed)
+    heli = sc.name == "helicopter"   # the paper's Table 2 is the helicopter's
     steps_s = a.steps if a.steps is not None else "all"
     configs = [(h, n, u, ph) for ph in phis for h in hiddens for (n, u) in hus]
     store = RowStore(out, "grid", progress_desc="grid", total=len(configs) + 1)
-    rows = [store.run(f"sdre|steps={steps_s}", {"controller": "sdre", "steps": steps_s, "speed_ftps": 20.0,
-                                                "paper_cost": PAPER_SDRE},
+    sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
+    rows = [store.run(f"sdre|steps={steps_s}|{sys_key}", {"controller": "sdre", "steps": steps_s, **sys_settings,
+                                                          "paper_cost": PAPER_SDRE if heli else "n/a"},
                       lambda: sdre_row(sc, a.steps))]
     for (h, n, u, ph) in configs:
         settings = {"controller": "mpnc", "level": a.level, "hidden": h, "horizon": n, "update": u,
-                    "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, "speed_ftps": 20.0,
-                    "paper_cost": PAPER_TABLE2.get((h, n, u, ph), "n/a")}
+                    "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, **sys_settings,
+                    "paper_cost": PAPER_TABLE2.get((h, n, u, ph), "n/a") if heli else "n/a"}
         key = "|".join(f"{k}={v}" for k, v in settings.items() if k != "paper_cost")
         rows.append(store.run(key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_flight(
             sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph, steps=a.steps,
@@ -103,10 +106,12 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         lines.append(f"| MPNC {'with' if ph else 'without'} phi | " + " | ".join(cells) + " |")
     lines.append(f"| SDRE alone | {rows[0]['entry']} |" + " |" * (len(heads) - 1))
     notes = [
+        f"{describe_system(sys_settings)}; "
         f"{'QUICK (tiny sizes, first ' + str(a.steps) + ' samples)' if quick else 'paper grid'}; level {a.level}, "
         f"{a.epochs} epochs; entry = accumulated eq. 3 cost, or the crash / envelope reason and time.",
         "Table 2 layout (hidden / horizon/update):\n\n" + "\n".join(lines) + "\n",
-        f"paper (FlightLab): SDRE alone {PAPER_SDRE}; MPNC 6.21-10.78; shape to compare, not digits.",
+        (f"paper (FlightLab): SDRE alone {PAPER_SDRE}; MPNC 6.21-10.78; shape to compare, not digits." if heli
+         else "paper_cost: the paper flew the helicopter only (n/a here)."),
         "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
     ]
     columns = ["controller", "hidden", "horizon", "update", "cost_to_go", "status", "entry", "cost", "crashed",

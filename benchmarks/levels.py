@@ -1,7 +1,8 @@
 """Table 1 on our plant: cost, GFLOPs and wall time per simplification level, in one run.
 
 For accurate and levels 1-4 at the paper's settings (200 neurons, horizon 25 /
-update 5, 10 epochs, 20 ft/s test path) one MPNC flight each
+update 5, 10 epochs) one MPNC flight each of a registered system (``--system NAME``,
+default the helicopter on the 20 ft/s test path; the paper's columns only there)
 (:func:`benchmarks.mpnc.mpnc_flight`), with each column also as a ratio to the
 accurate level.
 
@@ -22,8 +23,8 @@ on loop-free programs (``flops_check`` in the JSON): one derivative evaluation
 the compiled HLO counts more because fusion duplicates cheap producers), and one
 truth step (2 RK4 substeps = 8 derivative evaluations: ours vs 8 x one derivative).
 
-Options: ``--levels``, ``--steps``, ``--hidden``, ``--horizon``, ``--update``, ``--epochs``
-(as for ``mpnc``). With ``--out DIR``: ``DIR/levels.png`` (cost against time, ours
+Options: ``--system``, ``--speed``, ``--levels``, ``--steps``, ``--hidden``, ``--horizon``,
+``--update``, ``--epochs`` (as for ``mpnc``). With ``--out DIR``: ``DIR/levels.png`` (cost against time, ours
 and the paper's Table 1).
 """
 from __future__ import annotations
@@ -33,8 +34,8 @@ import os
 import jax
 import jax.numpy as jnp
 
-from benchmarks._common import RowStore, jaxpr_flops, xla_cost
-from benchmarks.mpnc import mpnc_flight, parse_options, scenario, sda_trips, settings_of
+from benchmarks._common import RowStore, describe_system, jaxpr_flops, load_scenario, xla_cost
+from benchmarks.mpnc import mpnc_flight, parse_options, sda_trips, settings_of
 
 #: The paper's Table 1 (200 neurons, 25/5; Pentium-3 750 MHz, MATLAB): cost, GFLOPs, seconds.
 PAPER_TABLE1 = {
@@ -47,30 +48,64 @@ PAPER_TABLE1 = {
 
 
 def flops_check(sc) -> dict:
-    """Loop-free check of the flop count: one truth step, XLA vs our jaxpr count vs 8 x one derivative."""
+    """Check of the flop count on one truth step: our jaxpr count vs XLA's analyses.
+
+    Any system: ``ours_step_flops`` (loop-aware jaxpr count), ``xla_step_flops``
+    (compiled HLO, loops once) and ``xla_step_flops_unoptimized``. The helicopter
+    also checks against one derivative evaluation (``mpnc_jax.systems.helicopter.truth``,
+    loop-free): ours vs XLA's unoptimized HLO, and the hand estimate of one step
+    (4 RK4 stages x substeps derivative evaluations); other systems report
+    ``deriv_check = "skipped: helicopter only"``.
+    """
+    t = sc.truth
+    u0 = jnp.zeros(t.n_u, sc.s0.dtype)
+    lowered_step = jax.jit(t.step).lower(sc.s0, u0)
+    xla_step = xla_cost(lowered_step.compile())
+    ours_step = jaxpr_flops(jax.make_jaxpr(t.step)(sc.s0, u0))
+    pre_step = lowered_step.cost_analysis() or {}
+    out = {
+        "xla_step_flops": xla_step["flops"], "xla_step_transcendentals": xla_step["transcendentals"],
+        "xla_step_flops_unoptimized": float(pre_step.get("flops", float("nan"))),
+        "ours_step_flops": ours_step["flops"], "ours_step_transcendentals": ours_step["transcendentals"],
+        "ours_over_xla_step": ours_step["flops"] / xla_step["flops"],
+    }
+    if sc.name != "helicopter":
+        out["deriv_check"] = "skipped: helicopter only"
+        return out
     from mpnc_jax.systems.helicopter import truth
 
-    p = sc.plant
-    u0 = jnp.zeros(p.n_u, sc.s0.dtype)
-    xla_step = xla_cost(jax.jit(p.step).lower(sc.s0, u0).compile())
-    ours_step = jaxpr_flops(jax.make_jaxpr(p.step)(sc.s0, u0))
-    c = p.c_trim + u0
-    lowered = jax.jit(truth.deriv).lower(p.params, sc.s0, c)
+    c = t.u_trim + u0
+    lowered = jax.jit(truth.deriv).lower(t.params, sc.s0, c)
     xla_deriv = xla_cost(lowered.compile())
     pre = lowered.cost_analysis() or {}
     xla_deriv_pre = float(pre.get("flops", float("nan")))
-    ours_deriv = jaxpr_flops(jax.make_jaxpr(truth.deriv)(p.params, sc.s0, c))
-    n_eval = 4 * p.params.n_substeps
-    return {
+    ours_deriv = jaxpr_flops(jax.make_jaxpr(truth.deriv)(t.params, sc.s0, c))
+    n_eval = 4 * t.params.n_substeps
+    out.update({
         "n_derivative_evals_per_step": n_eval,
-        "xla_step_flops": xla_step["flops"], "xla_step_transcendentals": xla_step["transcendentals"],
-        "ours_step_flops": ours_step["flops"], "ours_step_transcendentals": ours_step["transcendentals"],
         "xla_deriv_flops": xla_deriv["flops"], "xla_deriv_flops_unoptimized": xla_deriv_pre,
         "ours_deriv_flops": ours_deriv["flops"],
         "hand_step_flops": n_eval * ours_deriv["flops"],
         "ours_over_xla_unoptimized_deriv": ours_deriv["flops"] / xla_deriv_pre,
-        "ours_over_xla_step": ours_step["flops"] / xla_step["flops"],
-    }
+    })
+    return out
+
+
+def flops_check_note(check: dict) -> str:
+    """The note line of :func:`flops_check`."""
+    if "ours_deriv_flops" not in check:
+        return (f"flop-count check: one truth step, our jaxpr count {check['ours_step_flops']:.0f}, XLA compiled "
+                f"{check['xla_step_flops']:.0f}, XLA unoptimized {check['xla_step_flops_unoptimized']:.0f} (XLA "
+                f"counts a loop body once); derivative check {check['deriv_check']}.")
+    return (
+        f"flop-count check (loop-free): one derivative evaluation, our jaxpr count "
+        f"{check['ours_deriv_flops']:.0f} vs XLA on the unoptimized HLO {check['xla_deriv_flops_unoptimized']:.0f} "
+        f"(ratio {check['ours_over_xla_unoptimized_deriv']:.3f}) and on the compiled HLO "
+        f"{check['xla_deriv_flops']:.0f} (fusion duplicates elementwise producers into several consumers, so the "
+        f"compiled count is higher); one truth step: ours {check['ours_step_flops']:.0f}, hand estimate "
+        f"{check['n_derivative_evals_per_step']} derivative evaluations x {check['ours_deriv_flops']:.0f} = "
+        f"{check['hand_step_flops']:.0f} (+ the RK4 combinations and the quasi-steady tail inflow), XLA compiled "
+        f"{check['xla_step_flops']:.0f}.")
 
 
 def plot(rows, path) -> None:
@@ -120,10 +155,11 @@ def options(quick: bool = False):
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = parse_options(argv, quick)
-    sc = scenario()
+    _, sc, sys_settings = load_scenario(a.system, a.speed)
     check = flops_check(sc)
     trips = sda_trips(sc)
-    settings = settings_of(a)
+    settings = settings_of(a, sys_settings)
+    heli = sc.name == "helicopter"
     store = RowStore(out, "levels", progress_desc="levels", total=len(a.levels))
     rows = []
     for lv in a.levels:
@@ -135,7 +171,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     store.close()
     acc = next((r for r in rows if r["level"] == "accurate" and r["status"] == "ok"), None)
     for r in rows:
-        paper = PAPER_TABLE1.get(r["level"])
+        paper = PAPER_TABLE1.get(r["level"]) if heli else None   # the paper flew the helicopter
         if paper:
             r["paper_cost"], r["paper_gflops"], r["paper_seconds"] = paper
             pa = PAPER_TABLE1["accurate"]
@@ -146,15 +182,8 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             r["gflops_ratio"] = r["gflops"] / acc["gflops"]
             r["seconds_ratio"] = r["seconds"] / acc["seconds"]
     notes = [
-        f"settings: {settings}; {'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
-        f"flop-count check (loop-free): one derivative evaluation, our jaxpr count "
-        f"{check['ours_deriv_flops']:.0f} vs XLA on the unoptimized HLO {check['xla_deriv_flops_unoptimized']:.0f} "
-        f"(ratio {check['ours_over_xla_unoptimized_deriv']:.3f}) and on the compiled HLO "
-        f"{check['xla_deriv_flops']:.0f} (fusion duplicates elementwise producers into several consumers, so the "
-        f"compiled count is higher); one truth step: ours {check['ours_step_flops']:.0f}, hand estimate "
-        f"{check['n_derivative_evals_per_step']} derivative evaluations x {check['ours_deriv_flops']:.0f} = "
-        f"{check['hand_step_flops']:.0f} (+ the RK4 combinations and the quasi-steady tail inflow), XLA compiled "
-        f"{check['xla_step_flops']:.0f}.",
+        f"{describe_system(sys_settings)}; settings: {settings}; {'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
+        flops_check_note(check),
         f"gflops: loop-aware count of the update and advance programs x calls; Riccati SDA while loops "
         f"taken at the measured median of {trips:g} iterations; xla_gflops_loops_once: XLA's cost analysis "
         f"of the same compiled programs (every loop body counted once), shown to make the undercount visible.",

@@ -1,7 +1,8 @@
 """MPNC performance at the paper's settings, per simplification level (issue 4, item 7).
 
-For each level (accurate, 1, 2, 3, 4) one MPNC flight of the paper's test path at
-20 ft/s (200 neurons, horizon 25, update 5, 10 epochs, alpha 0.7, cost-to-go on)
+For each level (accurate, 1, 2, 3, 4) one MPNC flight of a registered system's scenario
+(``--system NAME``, default the helicopter on the paper's test path at 20 ft/s; 200
+neurons, horizon 25, update 5, 10 epochs, alpha 0.7, cost-to-go on)
 with :func:`mpnc_jax.flight.fly` (chunked driver: one compiled ``plan`` = the
 training update, one compiled ``advance`` = act + truth step over the update
 interval). Measured per level:
@@ -10,8 +11,8 @@ interval). Measured per level:
   blocked): median, p95, max;
 * flight wall time (run, compile excluded) and real-time factor = flight seconds /
   wall seconds;
-* compile time (``FlightResult.compile_seconds``: init + compile of both programs +
-  the first update's run, as ``fly`` measures it);
+* compile time (``FlightResult.compile_seconds``: the init, update and advance
+  programs compiled ahead of the run, as ``fly`` measures it; nothing is run twice);
 * memory: XLA's memory analysis of the compiled update program (arguments +
   outputs + temporaries) and the process's peak RSS so far;
 * flight cost (eq. 3 accumulated), crash verdict.
@@ -19,8 +20,10 @@ interval). Measured per level:
 Goals (issue 4): every update < 0.485 s at p95; level 3 flight <= 15 s; accurate
 <= 45 s; compile < 15 s; memory < 2 GiB.
 
-Options (after the name): ``--levels accurate,1,2,3,4`` ``--steps N`` (fly only the
-first N samples) ``--hidden --horizon --update --epochs`` (override the settings).
+Options (after the name): ``--system NAME`` ``--speed V`` ``--levels accurate,1,2,3,4``
+``--steps N`` (fly only the first N samples) ``--hidden --horizon --update --epochs``
+(override the settings). A configuration flown twice in one process compiles once
+(the controller is a value; ``compile_s`` is then 0 for the second flight).
 """
 from __future__ import annotations
 
@@ -31,47 +34,49 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._common import RowStore, jaxpr_flops, peak_rss_mb, xla_cost, xla_memory_mb
+from benchmarks._common import (RowStore, add_system_options, describe_system, jaxpr_flops, load_scenario,
+                                peak_rss_mb, tolerated_errors, xla_cost, xla_memory_mb)
 
 PAPER = dict(hidden=200, horizon=25, update=5, epochs=10)
 QUICK = dict(hidden=16, horizon=4, update=2, epochs=2)
 QUICK_STEPS = 12
 LEVEL_NAMES = ("accurate", "1", "2", "3", "4")
-UPDATE_BUDGET_S = 0.485  # the paper's update interval: 5 samples of 0.097 s
+UPDATE_BUDGET_S = 0.485  # the paper's update interval: 5 samples of 0.097 s (the helicopter's)
 GIB_MB = 1024.0
 
-#: Reuse one controller object per configuration within the process. The controller's
-#: optimizer (optax closures) is a static part of the compiled programs' cache key, so a
-#: fresh controller always recompiles; reusing it lets a second flight of the same
-#: configuration hit the in-memory compilation cache. Off for measurements (every
-#: row's compile time is then real); the smoke test turns it on.
-CACHE_CONTROLLERS = False
-_CONTROLLERS: dict = {}
+
+def update_budget_s(sc, update: int) -> float:
+    """Real-time budget of one update: the update interval, ``update`` samples of ``dt``
+    (:data:`UPDATE_BUDGET_S` for the helicopter at the paper's update 5)."""
+    return int(update) * float(sc.model.dt)
 
 
-def scenario(speed: float = 20.0):
-    from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
-
-    return helicopter_scenario(speed)
+def scenario(system: str = "helicopter", speed: float | None = None):
+    """The scenario of a registered system at ``speed`` (default: the system's own)."""
+    return load_scenario(system, speed)[1]
 
 
 def sda_trips(sc, n: int = 16, seed: int = 0) -> float:
     """Median SDA iteration count of the DARE on ``sdc(x)`` at ``n`` states near the start.
 
     Used as the trip count of the Riccati ``while_loop`` in :func:`jaxpr_flops`
-    (the only data-dependent loop in the programs). States: the initial hover state
-    and ``n - 1`` random perturbations (5 ft/s, 0.1 rad/s, 0.1 rad scale).
+    (the only data-dependent loop in the programs). States: the initial controller
+    state and ``n - 1`` random perturbations of half the tolerated error per component
+    (``1 / sqrt(Q_ii)``, Bryson's rule read back), none in the task's inertial position
+    (the design model does not depend on it).
     """
     from mpnc_jax.linalg import solve_dare_certified
 
-    x0 = np.asarray(sc.plant.observe(sc.s0))
+    x0 = np.asarray(sc.x0)
     rng = np.random.default_rng(seed)
-    scale = np.array([5, 5, 0.1, 0.1, 5, 0.1, 0.1, 0.1, 0.1, 0, 0, 0], float)
+    scale = 0.5 * tolerated_errors(sc.weights)
+    if sc.task.position_index is not None:
+        scale[np.asarray(sc.task.position_index)] = 0.0
     xs = x0 + rng.normal(size=(n, x0.size)) * scale
     xs[0] = x0
 
     def it(x):
-        Phi, Gamma = sc.plant.sdc(x)
+        Phi, Gamma = sc.model.sdc(x)
         return solve_dare_certified(Phi, Gamma, sc.weights.Q, sc.weights.R).iterations
 
     its = np.asarray(jax.jit(jax.vmap(it))(jnp.asarray(xs)))
@@ -88,43 +93,39 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
     programs (:func:`benchmarks._common.jaxpr_flops`, Riccati while loops at
     ``while_trips`` iterations) and XLA's own (loops counted once) analysis.
     """
+    from mpnc_jax.compile import aot
     from mpnc_jax.flight import advance_jit, flight_metrics, fly, init_jit, plan_jit
-    from mpnc_jax.systems.helicopter.scenario import flight_spec, make_controller
+    from mpnc_jax.scenario import flight_spec, make_controller
 
-    opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
-                cost_to_go=cost_to_go)
-    ckey = (id(sc.plant), tuple(sorted(opts.items())))
-    ctrl = _CONTROLLERS.get(ckey) if CACHE_CONTROLLERS else None
-    if ctrl is None:
-        ctrl = make_controller("mpnc", sc, **opts)
-        if CACHE_CONTROLLERS:
-            _CONTROLLERS[ckey] = ctrl
-    spec = flight_spec(sc, ctrl)
-    if steps is not None:
-        spec = spec.replace(n_steps=int(min(steps, spec.n_steps)))
+    ctrl = make_controller("mpnc", sc, level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs,
+                           alpha=alpha, cost_to_go=cost_to_go)
+    spec = flight_spec(sc, ctrl, None if steps is None else min(int(steps), sc.n_steps))
+    dt = float(sc.model.dt)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     res = fly(spec, sc.s0, key, progress=progress, jit_whole=False)  # chunked: latencies measured
     total = time.perf_counter() - t0
-    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    m = flight_metrics(res.records, res.final, spec)
     lat = np.asarray(res.update_seconds)
     train_ok = np.asarray(res.plan_info["train_ok"]) if isinstance(res.plan_info, dict) else None
     out = {
         "cost": m["cost"], "crashed": m["crashed"], "crash_reason": m["crash_reason"],
-        "crash_time_s": m["crash_time_s"], "rms_position_error_ft": m["rms_position_error_ft"],
+        "crash_time_s": m["crash_time_s"], "rms_position_error": m.get("rms_position_error"),
+        "position_units": m.get("position_units"),
         "control_effort": m["control_effort"], "n_steps": spec.n_steps, "n_updates": int(lat.size),
-        "flight_s": spec.n_steps * sc.plant.dt,
+        "flight_s": spec.n_steps * dt,
         "update_median_s": float(np.median(lat)), "update_p95_s": float(np.percentile(lat, 95)),
         "update_max_s": float(lat.max()),
         "seconds": float(res.wall_seconds), "compile_s": float(res.compile_seconds), "total_s": total,
-        "real_time_factor": float(spec.n_steps * sc.plant.dt / res.wall_seconds),
+        "real_time_factor": float(spec.n_steps * dt / res.wall_seconds),
         "epochs_skipped": int((~train_ok).sum()) if train_ok is not None else None,
     }
-    # The compiled programs (in-memory compilation cache hit: fly compiled the same ones).
-    fs = init_jit(spec, sc.s0, key)
+    # The compiled programs fly ran (mpnc_jax.compile.aot returns its executables: nothing recompiles).
+    init_c, _ = aot(init_jit, spec, sc.s0, key)
+    fs = init_c(spec, sc.s0, key)
     j0 = jnp.int32(0)
-    plan_c = plan_jit.lower(spec, fs, j0).compile()
-    adv_c = advance_jit.lower(spec, fs, j0).compile()   # a plan keeps the state's shapes: no run needed
+    plan_c, _ = aot(plan_jit, spec, fs, j0)
+    adv_c, _ = aot(advance_jit, spec, fs, j0)   # a plan keeps the state's shapes: no run needed
     mem = xla_memory_mb(plan_c)
     out["xla_update_mem_mb"] = mem.get("total_mb", float("nan"))
     out["xla_advance_mem_mb"] = xla_memory_mb(adv_c).get("total_mb", float("nan"))
@@ -158,6 +159,7 @@ def _flop_counts(spec, fs, j0, plan_c, adv_c, while_trips, wall):
 def options(quick: bool = False, *, levels_default=LEVEL_NAMES, prog="mpnc") -> argparse.ArgumentParser:
     """The options of ``mpnc`` and ``levels`` (the dispatcher adds --quick, --out, --cpu-devices)."""
     p = argparse.ArgumentParser(prog=f"python -m benchmarks {prog}", add_help=False)
+    add_system_options(p)
     p.add_argument("--levels", default=",".join(levels_default),
                    help=f"comma list of levels (default {','.join(levels_default)})")
     p.add_argument("--steps", type=int, default=QUICK_STEPS if quick else None,
@@ -174,9 +176,10 @@ def parse_options(argv, quick: bool, *, levels_default=LEVEL_NAMES) -> argparse.
     return a
 
 
-def settings_of(a) -> dict:
+def settings_of(a, system_settings: dict) -> dict:
+    """Row settings (also the resume key): the MPNC sizes, the samples flown and the system."""
     return {"hidden": a.hidden, "horizon": a.horizon, "update": a.update, "epochs": a.epochs,
-            "steps": a.steps if a.steps is not None else "all", "speed_ftps": 20.0, "alpha": 0.7}
+            "steps": a.steps if a.steps is not None else "all", **system_settings, "alpha": 0.7}
 
 
 def _met(v) -> str:
@@ -185,8 +188,8 @@ def _met(v) -> str:
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = parse_options(argv, quick)
-    sc = scenario()
-    settings = settings_of(a)
+    _, sc, sys_settings = load_scenario(a.system, a.speed)
+    settings = settings_of(a, sys_settings)
     store = RowStore(out, "mpnc", progress_desc="mpnc levels", total=len(a.levels), reuse=("levels",))
     rows = []
     for lv in a.levels:
@@ -195,7 +198,8 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
                         lambda lv=lv: mpnc_flight(sc, level=lv, hidden=a.hidden, horizon=a.horizon, update=a.update,
                                                   epochs=a.epochs, steps=a.steps, progress=f"mpnc level {lv}"))
         if row["status"] == "ok":
-            row["p95_under_interval"] = row["update_p95_s"] < UPDATE_BUDGET_S
+            row["update_budget_s"] = update_budget_s(sc, a.update)
+            row["p95_under_interval"] = row["update_p95_s"] < row["update_budget_s"]
             row["compile_under_15s"] = row["compile_s"] < 15.0
             row["memory_under_2GiB"] = max(row["peak_rss_mb"], row["xla_update_mem_mb"]) < 2 * GIB_MB
             limit = {"3": 15.0, "accurate": 45.0}.get(lv)
@@ -204,13 +208,16 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         rows.append(row)
     store.close()
     notes = [
-        f"settings: {settings}; {'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
+        f"{describe_system(sys_settings)}; settings: {settings}; "
+        f"{'QUICK (tiny sizes, not the paper settings)' if quick else 'paper settings'}",
         "update_*: wall time per training update (plan call, blocked); seconds: flight wall time without "
-        "compile; real_time_factor = flight seconds / wall seconds; compile_s as fly() measures it (init + "
-        "both compiles + the first update's run).",
+        "compile; real_time_factor = flight seconds / wall seconds; compile_s as fly() measures it (the init, "
+        "update and advance programs compiled ahead of the run; 0 when the same configuration was compiled "
+        "earlier in this process).",
         "memory: xla_update_mem_mb = XLA memory analysis of the compiled update (args + outputs + temps); "
         "peak_rss_mb = process ru_maxrss so far (includes all earlier rows).",
-        "goals: p95 < 0.485 s (every level), level 3 flight <= 15 s, accurate <= 45 s, compile < 15 s, "
+        f"goals: p95 < the update interval ({update_budget_s(sc, a.update):.3g} s; the paper's 0.485 s for the "
+        "helicopter at update 5) at every level, level 3 flight <= 15 s, accurate <= 45 s, compile < 15 s, "
         "memory < 2 GiB.",
         "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
     ]

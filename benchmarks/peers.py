@@ -1,22 +1,24 @@
 """Peers side by side (issue 5, item 3): same truth plant, test trajectory, limits, one process.
 
-Rows (20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epochs):
+Rows on a registered system's scenario (``--system NAME``; default the helicopter on
+the 20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epochs):
 
 * ``sdre mpnc_jax``: :class:`mpnc_jax.control.feedback.SDREController` flown with
   :func:`mpnc_jax.flight.fly` (one compiled ``lax.scan``);
 * ``sdre python-control``: :func:`python_control_sdre_flight`, the loop a user would
   write today (``control.dlqr`` every sample on ``Phi, Gamma`` from
-  ``jax.jit(plant.sdc)``, around ``jax.jit(plant.step)``); ``ratio`` = its wall time /
+  ``jax.jit(model.sdc)``, around ``jax.jit(truth.step)``); ``ratio`` = its wall time /
   mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
 * ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
   with the chunked driver (per-update latency);
 * ``nmpc casadi``: :class:`mpnc_jax.baselines.nmpc_casadi.CasadiNMPC` (IPOPT,
   multiple shooting on the 6DOF design model, horizon 25, solved every sample, warm
-  started) flown closed loop on the truth plant from a Python loop;
+  started) flown closed loop on the truth plant from a Python loop (helicopter only:
+  another system gets a row ``skipped: helicopter only``);
 * ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control);
 * ``shooting``: :class:`mpnc_jax.baselines.shooting.ShootingMPC` (control sequence
   optimized directly, level-1 SDC gradient, same horizon / update / epochs and
-  optimizer family).
+  optimizer family; rates :data:`SHOOTING_DBD`, measured on the helicopter).
 
 Cost is eq. 3 accumulated over the scored samples by the stage cost
 :func:`mpnc_jax.mpnc.cost.stage_cost` (the Python loops call the same function,

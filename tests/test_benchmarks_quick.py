@@ -1,10 +1,13 @@
-"""The flight / mpnc / levels / grid benchmarks at tiny sizes, in-process, so they cannot rot.
+"""The flight / mpnc / levels / grid / peers / montecarlo benchmarks at tiny sizes, in-process, so they cannot rot.
 
 One process, so the scenario (trim) and the compiled MPNC programs are shared:
 ``mpnc``, ``levels`` and ``grid`` use the same tiny configuration (level 3, 4
-hidden units, horizon 2 / update 2, 1 epoch, 4 samples), compiled once. Checks
-structure and bookkeeping (rows, resume, crash/error recording, flop counter
-against XLA on a loop-free program, loop trip counts), never speed.
+hidden units, horizon 2 / update 2, 1 epoch, 4 samples), compiled once (equal
+controllers are equal values: ``mpnc_jax.compile.aot`` hands back the same
+executables). Checks structure and bookkeeping (rows, resume, crash/error
+recording, flop counter against XLA on a loop-free program, loop trip counts),
+never speed; and that ``--system`` runs them on a second registered plant
+(the cart-pole), helicopter-only rows skipped, not crashed.
 """
 import json
 
@@ -19,11 +22,7 @@ TINY = ["--levels", "3", "--steps", "4", "--hidden", "4", "--horizon", "2", "--u
 
 @pytest.fixture(scope="module")
 def out(tmp_path_factory):
-    from benchmarks import mpnc
-
-    mpnc.CACHE_CONTROLLERS = True   # compile the tiny configuration once for the whole module
-    yield tmp_path_factory.mktemp("bench")
-    mpnc.CACHE_CONTROLLERS = False
+    return tmp_path_factory.mktemp("bench")
 
 
 def test_jaxpr_flops_counts_loops_and_matches_xla_on_loop_free():
@@ -142,3 +141,66 @@ def test_startup_quick_times_a_cold_and_a_warm_cli_process():
         {"t_s": 0.1, "phase": "trimming"}, {"t_s": 2.0, "phase": "linearizing"},
         {"t_s": 3.0, "phase": "sdre: compiling"}, {"t_s": 6.5, "phase": "sdre: flown in 0.2 s"}]})
     assert ph == {"startup_s": 1.0, "trim_s": 1.9, "linearize_design_s": 1.0, "flights_s": 3.5, "finish_s": 2.5}
+
+
+# --------------------------------------------------------------------------- --system
+
+
+OTHER = "cartpole"   # a registered system without a speed, a mass field or the helicopter's NMPC model
+
+
+@pytest.fixture(scope="module")
+def other_system():
+    from mpnc_jax import registry
+
+    if OTHER not in registry.names():
+        pytest.skip(f"system {OTHER!r} not registered")
+    return OTHER
+
+
+def test_levels_and_grid_on_another_system(other_system, tmp_path):
+    from benchmarks import grid, levels
+
+    rep = levels.run(quick=True, out=tmp_path, argv=["--system", other_system, *TINY])
+    (row,) = rep["rows"]
+    assert row["status"] == "ok", row
+    assert row["system"] == other_system and row["gflops"] > row["xla_gflops_loops_once"] > 0
+    assert "paper_cost" not in row   # the paper flew the helicopter
+    assert rep["flops_check"]["deriv_check"] == "skipped: helicopter only"
+    rep = grid.run(quick=True, out=tmp_path, argv=["--system", other_system, "--hidden", "4", "--hu", "2/2",
+                                                   "--phi", "on", "--epochs", "1", "--steps", "4"])
+    assert [r["status"] for r in rep["rows"]] == ["ok", "ok"]
+    assert rep["rows"][1]["paper_cost"] == "n/a" and rep["rows"][0]["system"] == other_system
+
+
+def test_flight_on_another_system_via_dispatcher(other_system, tmp_path, capsys):
+    from benchmarks.__main__ import main
+
+    assert main(["flight", "--quick", "--out", str(tmp_path), "--system", other_system, "--steps", "4",
+                 "--batch", "2", "--repeats", "1"]) == 0
+    rep = json.loads((tmp_path / "flight.json").read_text())
+    assert all(r["status"] in ("ok", "skipped") for r in rep["rows"]), rep["rows"]
+    assert rep["rows"][2]["perturbed"].startswith("initial state") and rep["rows"][2]["system"] == other_system
+
+
+def test_peers_quick_on_another_system(other_system):
+    from benchmarks import peers
+
+    rep = peers.run(quick=True, argv=["--system", other_system, "--steps", "6", "--epochs", "1",
+                                      "--only", "sdre-jax,sdre-control,nmpc,mpnc,shooting"])
+    by = {r["row"]: r for r in rep["rows"]}
+    assert by["nmpc"]["status"] == "skipped" and "helicopter only" in by["nmpc"]["skipped"]
+    for name in ("sdre-jax", "mpnc", "shooting"):
+        assert by[name]["status"] == "ok", by[name]
+        assert by[name]["scored_steps"] == 6
+    if by["sdre-control"]["status"] != "skipped":   # python-control installed
+        assert by["sdre-control"]["status"] == "ok" and by["sdre-control"]["match_ok"], by["sdre-control"]
+
+
+def test_montecarlo_quick_on_another_system(other_system):
+    from benchmarks import montecarlo
+
+    rep = montecarlo.run(quick=True, argv=["--system", other_system, "--batches", "2", "--steps", "6",
+                                           "--controllers", "sdre", "--scaling-batch", "0"])
+    (row,) = rep["rows"]
+    assert row["batch"] == 2 and row["flights_per_s"] > 0 and row["crash_rate"] == 0.0
