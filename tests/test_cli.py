@@ -44,10 +44,10 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     for phrase in ("compilation cache: " + str(tmp_path / "cache"), "designing the hover LQ gain", "compiling"):
         assert phrase in cap.err, phrase
     res = json.loads((out / "result.json").read_text())
-    for k in ("controller", "speed_ftps", "cost", "crashed", "crash_time_s", "rms_position_error_ft",
-              "max_position_error_ft", "control_effort", "wall_seconds"):
+    for k in ("system", "controller", "speed", "cost", "crashed", "crash_time_s", "rms_position_error",
+              "max_position_error", "position_units", "control_effort", "wall_seconds"):
         assert k in res, k
-    assert res["controller"] == "sdre" and res["speed_ftps"] == 20.0
+    assert res["controller"] == "sdre" and res["speed"] == 20.0 and res["system"] == "helicopter"
     assert json.loads((out / "result_sdre.json").read_text()) == res
     traj = np.load(out / "trajectory_sdre.npz")
     assert traj["s"].shape[1] == 26 and traj["u"].shape[1] == 4
@@ -57,7 +57,22 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
         assert (out / png).stat().st_size > 10_000
     phases = json.loads((out / "timings.json").read_text())["phases"]
     assert [p["t_s"] for p in phases] == sorted(p["t_s"] for p in phases)
-    assert os.listdir(tmp_path / "cache")           # the persistent cache was written
+
+
+def test_a_cli_process_writes_and_reuses_the_persistent_cache(tmp_path):
+    # a fresh process (JAX fixes its cache at the first compile, so not in-process)
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "mpnc_jax.cli", "trim", "--json", "--cache-dir", str(cache)]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert f"compilation cache: {cache}" in first.stderr
+    entries = set(os.listdir(cache))
+    assert entries                                   # the compiled programs were written
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0 and json.loads(second.stdout) == json.loads(first.stdout)
+    assert set(os.listdir(cache)) == entries         # reused: nothing new to compile
+    off = subprocess.run(cmd[:-2] + ["--no-cache"], capture_output=True, text=True, timeout=600)
+    assert off.returncode == 0 and "compilation cache: off" in off.stderr
 
 
 def test_a_failing_plot_loses_no_result(tmp_path, capsys, monkeypatch):

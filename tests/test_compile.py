@@ -55,16 +55,18 @@ class CountingLQ(Controller):
     K: jax.Array
     tag: int = pytree.field(pytree_node=False, default=0)
 
-    def init(self, plant, task, s0, key):
+    plans = True
+
+    def init(self, model, task, m0, key):
         return jnp.zeros(())
 
-    def plan(self, plant, task, state, s, k):
+    def plan(self, model, task, state, obs, k):
         jax.debug.callback(lambda: _COUNTS.__setitem__("plan", _COUNTS["plan"] + 1), ordered=False)
         return state, {}
 
-    def act(self, plant, task, state, s, k):
+    def act(self, model, task, state, obs, k):
         jax.debug.callback(lambda: _COUNTS.__setitem__("act", _COUNTS["act"] + 1), ordered=False)
-        return -self.K @ task.tracking_error(plant.observe(s), k), state, {}
+        return -self.K @ obs.e, state, {}
 
 
 _COUNTS = {"plan": 0, "act": 0}

@@ -7,6 +7,7 @@ import scipy.linalg
 
 from mpnc_jax import pytree
 from mpnc_jax.control.feedback import LQController, SDREController, design_lq_gain
+from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.flight import FlightSpec, flight_metrics, fly, fly_scan
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.systems.base import Plant, SetpointTask
@@ -110,7 +111,7 @@ def test_crash_freezes_state_masks_cost_and_reports_time():
     assert np.all(np.asarray(res.records.cost)[k:] == 0)
     frozen = np.asarray(res.records.s)[k:]
     assert np.all(frozen == frozen[0])
-    m = flight_metrics(res.records, res.final, plant.dt, plant.u_limits, pos_index=(0,))
+    m = flight_metrics(res.records, res.final, spec)
     assert m["crashed"] and m["crash_time_s"] == pytest.approx(k * plant.dt)
     assert m["scored_steps"] == k
 
@@ -133,7 +134,7 @@ def test_sdre_on_linear_plant_equals_lq_flight():
     K = design_lq_gain(plant, jnp.zeros(2), Q, R)
     s0 = jnp.array([1.0, 0.0])
     lq = fly(_spec(plant, LQController(K=K)), s0)
-    sd = fly(_spec(plant, SDREController(Q=Q, R=R, fallback_K=K)), s0)
+    sd = fly(_spec(plant, SDREController(sdre=SDRE(Q, R, K))), s0)
     np.testing.assert_allclose(np.asarray(sd.records.u), np.asarray(lq.records.u), atol=1e-9)
 
 

@@ -69,10 +69,10 @@ def test_crash_monitor_codes(sc, case, code):
 def test_sdre_tracks_the_test_path_at_20_ftps(sc):
     spec = flight_spec(sc, make_controller("sdre", sc))
     res = fly(spec, sc.s0)
-    m = flight_metrics(res.records, res.final, sc.plant.dt, sc.plant.u_limits)
+    m = flight_metrics(res.records, res.final, spec)
     assert not m["crashed"], m
     assert m["scored_steps"] == sc.n_steps
-    assert m["rms_position_error_ft"] < 10.0
+    assert m["rms_position_error"] < 10.0 and m["position_units"] == "ft"
     assert bool(np.all(np.asarray(res.records.info["sdre_ok"])))
     # the commanded controls stay within the paper's limits
     assert np.all(np.abs(np.asarray(res.records.c)) <= np.asarray(sc.plant.u_limits) + 1e-12)

@@ -193,8 +193,12 @@ def test_command_saturation_before_servos(params, hover):
     np.testing.assert_allclose(np.asarray(d[22:26]), np.full(4, DEG / params.tau_servo), rtol=1e-12)
 
 
-def test_float32_step_keeps_dtype(params, hover):
+def test_float32_step_keeps_dtype_and_matches_float64(params, hover):
     p32 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
-    out = jax.jit(lambda s, c: H.step(p32, s, c))(hover.s.astype(jnp.float32), hover.c.astype(jnp.float32))
+    c = hover.c + jnp.array([0.01, -0.005, 0.002, 0.003])   # off trim: every state moves
+    out = jax.jit(lambda s, c: H.step(p32, s, c))(hover.s.astype(jnp.float32), c.astype(jnp.float32))
     assert out.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(out), np.asarray(hover.s), atol=2e-3 * 100)
+    ref = np.asarray(jax.jit(lambda s, c: H.step(params, s, c))(hover.s, c))
+    # every state within 16 float32 ulps (eps 1.19e-7) of the float64 step, relative to
+    # max(1, |state|): observed at most 2.4e-7 (w-velocity and the inflow states)
+    np.testing.assert_array_less(np.abs(np.asarray(out, np.float64) - ref), 16 * 1.19e-7 * np.maximum(1.0, np.abs(ref)))

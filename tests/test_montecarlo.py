@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from mpnc_jax.flight import FlightSpec, flight_metrics, fly
-from mpnc_jax.montecarlo import run_montecarlo
-from mpnc_jax.systems.helicopter.scenario import helicopter_scenario, make_controller
+from mpnc_jax.montecarlo import NoPerturbation, run_montecarlo
+from mpnc_jax.scenario import make_controller
+from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 from mpnc_jax.systems.helicopter import uncertainty as unc
-from mpnc_jax.systems.helicopter.disturbed import DisturbedHelicopter
+from mpnc_jax.systems.helicopter.disturbed import DisturbedHelicopter, helicopter_perturbation
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 from mpnc_jax.systems.helicopter.wind import wind_model
 
@@ -24,8 +25,8 @@ def sc():
 
 
 def _mc(sc, n, wind, scale, **kw):
-    return run_montecarlo("lq", n, wind, scale, seed=kw.pop("seed", 0), chunk=kw.pop("chunk", min(n, 4)),
-                          scenario=sc, n_steps=N_STEPS, **kw)
+    return run_montecarlo(sc, make_controller("lq", sc), n, helicopter_perturbation(sc, wind, scale),
+                          seed=kw.pop("seed", 0), chunk=kw.pop("chunk", min(n, 4)), n_steps=N_STEPS, **kw)
 
 
 def test_nominal_batch_equals_plain_flight(sc):
@@ -35,9 +36,9 @@ def test_nominal_batch_equals_plain_flight(sc):
     spec = FlightSpec(truth=sc.plant, model=sc.plant, controller=ctrl, task=sc.task, weights=sc.weights,
                       monitor=sc.monitor, n_steps=N_STEPS)
     ref = fly(spec, sc.s0)
-    m = flight_metrics(ref.records, ref.final, sc.plant.dt, sc.plant.u_limits)
+    m = flight_metrics(ref.records, ref.final, spec)
     for r in res.rows:
-        for k in ("cost", "rms_position_error_ft", "max_position_error_ft", "control_effort"):
+        for k in ("cost", "rms_position_error", "max_position_error", "control_effort", "saturation_fraction"):
             np.testing.assert_allclose(r[k], m[k], rtol=1e-10, err_msg=k)
         assert r["saturation_time_s"] == pytest.approx(m["saturation_fraction"] * m["flight_time_s"])
         assert r["crashed"] == m["crashed"] and r["scored_steps"] == m["scored_steps"] == N_STEPS
@@ -50,7 +51,7 @@ def test_disturbed_flights_reproducible_and_chunk_independent(sc):
     b = _mc(sc, 4, "moderate", 1.0)
     assert len(a.rows) == 6
     for ra, rb in zip(a.rows[:4], b.rows):
-        for k in ("cost", "rms_position_error_ft", "pert_mass", "pert_cg_x"):
+        for k in ("cost", "rms_position_error", "pert_mass", "pert_cg_x"):
             assert ra[k] == rb[k], k
     costs = np.array([r["cost"] for r in a.rows])
     assert np.all(np.isfinite(costs)) and np.ptp(costs) > 0.01 * costs.mean()  # flights differ
@@ -66,7 +67,7 @@ def test_crashes_are_recorded_not_dropped(sc):
     res = _mc(sc, 4, wm, 1.0)
     assert len(res.rows) == 4
     crashed = [r for r in res.rows if r["crashed"]]
-    assert crashed, [r["max_position_error_ft"] for r in res.rows]
+    assert crashed, [r["max_position_error"] for r in res.rows]
     for r in crashed:
         assert r["crash_code"] != 0 and isinstance(r["crash_reason"], str)
         assert 0 < r["crash_time_s"] <= N_STEPS * sc.plant.dt and r["scored_steps"] < N_STEPS
@@ -75,19 +76,25 @@ def test_crashes_are_recorded_not_dropped(sc):
 
 
 def test_bad_input(sc):
-    for kw, msg in [(dict(n=0), "positive"), (dict(n=-3), "positive"), (dict(n=4, chunk=5), "exceed"),
-                    (dict(n=4, wind="gale"), "wind"), (dict(n=4, uncertainty=float("nan")), "finite"),
-                    (dict(n=4, uncertainty=-1.0), ">= 0"), (dict(n=4, uncertainty=10.0), "multiplier")]:
-        args = dict(controller_name="lq", n=4, wind="none", uncertainty=0.0, scenario=sc)
+    lq = make_controller("lq", sc)
+    for kw, msg in [(dict(n=0), "positive"), (dict(n=-3), "positive"), (dict(n=4, chunk=5), "exceed")]:
+        args = dict(sc=sc, controller=lq, n=4)
         args.update(kw)
         with pytest.raises(ValueError, match=msg):
             run_montecarlo(**args)
-    with pytest.raises(ValueError, match="controller"):
-        run_montecarlo("pid", 4, scenario=sc)
-    # scale 2 samples servo lags down to 0.2 tau: h / tau = 4.9, beyond RK4's real-axis limit
-    # (measured: such a flight went non-finite within 0.4 s for every controller)
-    with pytest.raises(ValueError, match="integrable"):
-        run_montecarlo("lq", 4, "none", 2.0, scenario=sc)
+    for kw, msg in [(dict(wind="gale"), "wind"), (dict(uncertainty=float("nan")), "finite"),
+                    (dict(uncertainty=-1.0), ">= 0"), (dict(uncertainty=10.0), "multiplier"),
+                    # scale 2 samples servo lags down to 0.2 tau: h / tau = 4.9, beyond RK4's
+                    # real-axis limit (measured: such a flight went non-finite within 0.4 s for
+                    # every controller)
+                    (dict(uncertainty=2.0), "integrable")]:
+        with pytest.raises(ValueError, match=msg):
+            helicopter_perturbation(sc, **{"wind": "none", "uncertainty": 0.0, **kw})
+    with pytest.raises(ValueError, match="Controller object"):
+        run_montecarlo(sc, "pid", 4)
+    # nothing drawn: the default perturbation says its flights are identical
+    assert NoPerturbation(truth=sc.truth).identical and helicopter_perturbation(sc, "none", 0.0).identical
+    assert not helicopter_perturbation(sc, "light", 0.0).identical
 
 
 def test_perturbation_apply_and_validation(sc):
@@ -109,9 +116,15 @@ def test_perturbation_apply_and_validation(sc):
     # std of N(0,1) truncated at +-2 is 0.8796
     np.testing.assert_allclose(np.std(m), 0.2 * 0.8796, rtol=0.05)
     # the disturbed plant with nominal params and no wind steps exactly like the nominal plant
-    dp = DisturbedHelicopter(nominal=sc.plant, params=sc.plant.params, wind=wind_model("none"),
+    dp = DisturbedHelicopter(model=sc.plant, params=sc.plant.params, wind=wind_model("none"),
                              key=jax.random.PRNGKey(0))
+    # a controller learns only the 26 helicopter states: the filter states and counter stay hidden
+    np.testing.assert_array_equal(np.asarray(dp.measure(dp.initial_state(sc.s0))), np.asarray(sc.s0))
+    assert dp.u_trim is sc.plant.u_trim and dp.n_x == 12 and dp.dt == sc.plant.dt
     u = jnp.array([0.01, -0.005, 0.002, 0.0])
     s1 = jax.jit(dp.step)(dp.initial_state(sc.s0), u)
-    np.testing.assert_array_equal(np.asarray(s1[:26]), np.asarray(jax.jit(sc.plant.step)(sc.s0, u)))
+    # Not bitwise: the zero wind still enters the rotor's inflow arithmetic, and jaxlib 0.12's XLA
+    # fuses (contracts) that differently from the nominal program (observed 3.7e-15 relative;
+    # jaxlib 0.10 happened to give identical bits). 1e-13 is a few tens of ulps.
+    np.testing.assert_allclose(np.asarray(s1[:26]), np.asarray(jax.jit(sc.plant.step)(sc.s0, u)), rtol=1e-13, atol=0)
     assert float(s1[-1]) == 1.0

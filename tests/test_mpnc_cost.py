@@ -54,10 +54,19 @@ def test_stage_cost_eq3(u):
     np.testing.assert_allclose(np.asarray(g), 2 * R @ u + 2 * RS @ uo, rtol=1e-13, atol=1e-14)
 
 
-def test_terminal_cost():
-    P = scipy.linalg.solve_discrete_are(np.array([[1.1, 0.2], [0.0, 0.9]]), np.array([[0.0], [1.0]]), Q, np.eye(1))
-    e = np.array([0.3, -0.8])
-    np.testing.assert_allclose(float(terminal_cost(jnp.asarray(P), jnp.asarray(e))), e @ P @ e, rtol=1e-14)
+def test_terminal_cost_is_the_lq_cost_to_go():
+    # independent meaning of e'Pe (eq. 10): the infinite-horizon cost sum_k e'Qe + u'Ru of the
+    # optimal LQ closed loop u = -K e from e, summed here by simulation (scipy's DARE for P, K)
+    A, B, Rr = np.array([[1.1, 0.2], [0.0, 0.9]]), np.array([[0.0], [1.0]]), np.eye(1)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, Rr)
+    K = np.linalg.solve(Rr + B.T @ P @ B, B.T @ P @ A)
+    e0 = np.array([0.3, -0.8])
+    e, total = e0.copy(), 0.0
+    for _ in range(400):
+        u = -K @ e
+        total += e @ Q @ e + u @ Rr @ u
+        e = (A - B @ K) @ e
+    np.testing.assert_allclose(float(terminal_cost(jnp.asarray(P), jnp.asarray(e0))), total, rtol=1e-10)
 
 
 @pytest.mark.parametrize("args, msg", [

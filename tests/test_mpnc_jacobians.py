@@ -195,11 +195,14 @@ def test_exact_gradient_matches_central_differences(setup):
 
 
 def test_exact_differs_from_surrogate(setup):
-    """The surrogate is an approximation here (hidden lag, frozen K): the gradients differ."""
+    """The surrogate is an approximation here (hidden lag, frozen K): the gradients differ, but
+    the surrogate's is still a descent direction of the exact cost (positive inner product with
+    the exact gradient), which is what training through it relies on."""
     _, _, g_exact = _cost_and_grad(setup, Exact().first, _empty())
     _, _, g_sdc = _cost_and_grad(setup, SDCJacobian().first, _empty())
     rel = np.linalg.norm(g_exact - g_sdc) / np.linalg.norm(g_exact)
-    assert 1e-3 < rel < 1.5, rel
+    assert rel > 1e-3, rel
+    assert float(np.dot(g_exact, g_sdc)) > 0.0
 
 
 # --------------------------------------------------------------------------- level 1

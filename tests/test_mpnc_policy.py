@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpnc_jax.mpnc.policy import Policy, composite, concat_features, helicopter_features
+from mpnc_jax.mpnc.policy import Policy, composite, concat_features
+from mpnc_jax.systems.helicopter.scenario import helicopter_features
 
 
 def _numpy_forward(params, z):

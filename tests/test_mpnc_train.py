@@ -17,6 +17,7 @@ from mpnc_jax.mpnc import (
     FrozenPhiK, MPNCConfig, MPNCController, ReuseOverlap, SDCJacobian, delta_bar_delta,
     init_train_state, make_update, stage_cost,
 )
+from mpnc_jax.control.controller import observe
 from mpnc_jax.control.sdre import SDRE
 from test_mpnc_jacobians import WEIGHTS, WavyTask, make_plant
 
@@ -67,7 +68,7 @@ def test_nonfinite_state_and_bad_objects_rejected():
         ctrl.init(plant, task, S0.at[2].set(jnp.nan), jax.random.PRNGKey(0))
     state = ctrl.init(plant, task, S0, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="non-finite"):
-        ctrl.plan(plant, task, state, S0.at[0].set(jnp.inf), 0)
+        ctrl.plan(plant, task, state, observe(plant, task, S0.at[0].set(jnp.inf), 0), 0)
     with pytest.raises(ValueError, match="JacobianStrategy"):
         make_update(ctrl.policy, WEIGHTS, ctrl.sdre, cfg, "3", optax.sgd(0.1))
     with pytest.raises(ValueError, match="JacobianStrategy"):
@@ -93,12 +94,12 @@ def l3_flight():
     cfg = MPNCConfig(hidden=16, horizon=10, update=2, epochs=5, alpha=0.7)
     ctrl = MPNCController.create(plant, WEIGHTS, cfg, strategy=FrozenPhiK(), optimizer=delta_bar_delta(1e-2))
     state = ctrl.init(plant, task, S0, jax.random.PRNGKey(0))
-    act = jax.jit(lambda st, s, k: ctrl.act(plant, task, st, s, k))
+    act = jax.jit(lambda st, s, k: ctrl.act(plant, task, st, observe(plant, task, s, k), k))
     TRACES.clear()
     s, total, infos, traces_after_first = S0, 0.0, [], None
     for k in range(T):
         if k % ctrl.update_every == 0:
-            state, info = ctrl.plan(plant, task, state, s, k)
+            state, info = ctrl.plan(plant, task, state, observe(plant, task, s, k), k)
             infos.append(jax.tree.map(np.asarray, info))
         u, state, _ = act(state, s, k)
         c, s = _cost_and_step(plant, task, s, u, k)
@@ -143,11 +144,29 @@ def test_training_lowers_cost_within_updates(l3_flight):
     assert np.median(last / first) < 1.0
 
 
+def _mpnc_flight_cost(seed: int) -> float:
+    """Closed-loop cost of the l3_flight configuration with network seed ``seed``."""
+    plant, task = make_plant(), WavyTask()
+    cfg = MPNCConfig(hidden=16, horizon=10, update=2, epochs=5, alpha=0.7)
+    ctrl = MPNCController.create(plant, WEIGHTS, cfg, strategy=FrozenPhiK(), optimizer=delta_bar_delta(1e-2))
+    state = ctrl.init(plant, task, S0, jax.random.PRNGKey(seed))
+    act = jax.jit(lambda st, s, k: ctrl.act(plant, task, st, observe(plant, task, s, k), k))
+    s, total = S0, 0.0
+    for k in range(T):
+        if k % ctrl.update_every == 0:
+            state, _ = ctrl.plan(plant, task, state, observe(plant, task, s, k), k)
+        u, state, _ = act(state, s, k)
+        c, s = _cost_and_step(plant, task, s, u, k)
+        total += float(c)
+    return total
+
+
 def test_mpnc_beats_sdre_alone_in_closed_loop(l3_flight):
+    # The claim is that MPNC improves on SDRE alone. Its bar is that claim (ratio < 1), not a
+    # margin read off an observed run; it must hold for every one of three network seeds.
     sdre = _sdre_alone_cost()
-    mpnc = l3_flight["total"]
-    # measured here: SDRE ~35, MPNC ~25 over 50 samples (ratio ~0.7); 0.9 leaves margin
-    assert mpnc < 0.9 * sdre, (mpnc, sdre)
+    costs = [l3_flight["total"]] + [_mpnc_flight_cost(seed) for seed in (1, 2)]
+    assert all(c < sdre for c in costs), (costs, sdre)
 
 
 def test_weights_carry_over_and_alpha_zero_is_sdre(l3_flight):
@@ -156,7 +175,7 @@ def test_weights_carry_over_and_alpha_zero_is_sdre(l3_flight):
     cfg0 = MPNCConfig(hidden=16, horizon=10, update=2, epochs=5, alpha=0.0)
     ctrl0 = MPNCController.create(plant, WEIGHTS, cfg0)
     s, k = l3_flight["s_end"], T
-    u0, _, info = ctrl0.act(plant, task, l3_flight["state"], s, k)
+    u0, _, info = ctrl0.act(plant, task, l3_flight["state"], observe(plant, task, s, k), k)
     x = plant.observe(s)
     Phi, Gamma = (np.asarray(M) for M in plant.sdc(x))
     Q, R = np.asarray(WEIGHTS.Q), np.asarray(WEIGHTS.R)

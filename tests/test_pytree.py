@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from mpnc_jax import pytree
-from mpnc_jax.baselines.shooting import ExactGradient, SDCGradient
 from mpnc_jax.mpnc import jacobians as jac
 from mpnc_jax.mpnc.train import MPNCConfig
 
@@ -33,7 +32,7 @@ class _B(pytree.PyTreeNode):      # same field names, types and static values as
 
 EMPTY = [jac._ExactRule(), jac._FreshSurrogate(), jac._CachedPhi(), jac._CachedAll(), jac._CachedWhereValid(),
          jac.Exact(), jac.SDCJacobian(), jac.FrozenPhi(), jac.FrozenPhiK(), jac.ReuseOverlap(),
-         ExactGradient(), SDCGradient()]
+]
 
 
 def test_different_classes_have_different_structures():

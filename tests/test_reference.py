@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mpnc_jax import reference as ref
+from mpnc_jax.systems.helicopter import path as ref
 from mpnc_jax.systems.helicopter import design as d
 
 TRIM = (math.radians(4.5), math.radians(-2.0))
@@ -43,7 +43,8 @@ def test_waypoints_and_box(sampled):
     # it visits every waypoint, and starts / ends at them
     dist = np.linalg.norm(pos[None, :, :] - wp[:, None, :], axis=2).min(axis=1)
     assert dist.max() < 0.05
-    np.testing.assert_allclose(pos[0], wp[0]) and np.testing.assert_allclose(pos[-1], wp[-1])
+    np.testing.assert_allclose(pos[0], wp[0])
+    np.testing.assert_allclose(pos[-1], wp[-1])
     # length: sum of straight and arc pieces equals the sampled polyline length
     seg = np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()
     assert seg == pytest.approx(float(path.length), rel=1e-6)

@@ -15,11 +15,13 @@ import numpy as np
 import pytest
 
 from mpnc_jax.montecarlo import run_montecarlo
+from mpnc_jax.scenario import make_controller
+from mpnc_jax.systems.helicopter.disturbed import helicopter_perturbation
 from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 from mpnc_jax.sharding import batch_mesh, pad_batch, padded_size
 
 N_STEPS = 40
-KEYS = ("cost", "rms_position_error_ft", "max_position_error_ft", "control_effort", "saturation_time_s",
+KEYS = ("cost", "rms_position_error", "max_position_error", "control_effort", "saturation_time_s",
         "crash_code", "crash_step", "pert_mass", "pert_Iyy")
 
 CHILD = textwrap.dedent("""
@@ -28,11 +30,14 @@ CHILD = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_numpy_rank_promotion", "raise")
     from mpnc_jax.montecarlo import run_montecarlo
+    from mpnc_jax.scenario import make_controller
     from mpnc_jax.sharding import batch_mesh
+    from mpnc_jax.systems.helicopter.disturbed import helicopter_perturbation
     assert len(jax.devices()) == 4, jax.devices()
     sc = pickle.load(open(sys.argv[1], "rb"))
     mesh = batch_mesh()
-    res = run_montecarlo("lq", 6, "moderate", 1.0, seed=0, chunk=3, mesh=mesh, scenario=sc, n_steps=%d)
+    res = run_montecarlo(sc, make_controller("lq", sc), 6, helicopter_perturbation(sc, "moderate", 1.0), seed=0,
+                         chunk=3, mesh=mesh, n_steps=%d)
     print("RESULT" + json.dumps({"rows": res.rows, "paths": res.paths.tolist(), "n_dev": int(mesh.devices.size)}))
 """ % N_STEPS)
 
@@ -52,7 +57,8 @@ def test_pad_and_trim_helpers():
 def test_one_vs_four_devices_identical(tmp_path):
     sc = helicopter_scenario(20.0)
     # on this process' devices (1 CPU); chunks of 4 = the shapes of tests/test_montecarlo.py (cached program)
-    ref = run_montecarlo("lq", 6, "moderate", 1.0, seed=0, chunk=4, scenario=sc, n_steps=N_STEPS)
+    ref = run_montecarlo(sc, make_controller("lq", sc), 6, helicopter_perturbation(sc, "moderate", 1.0), seed=0,
+                         chunk=4, n_steps=N_STEPS)
     f = tmp_path / "sc.pkl"
     with open(f, "wb") as fh:
         pickle.dump(sc, fh)
