@@ -326,7 +326,7 @@ def metrics(records: StepRecord, final: FlightState, dt: float, model, task) -> 
         out["rms_position_error"] = jnp.where(n > 0, jnp.sqrt(jnp.sum(pe ** 2) / jnp.maximum(n, 1)), jnp.nan)
         out["max_position_error"] = jnp.where(n > 0, jnp.max(pe), jnp.nan)
     out["control_effort"] = jnp.sum(jnp.where(scored[:, None], records.u, 0.0) ** 2) * dt
-    lo, hi = jnp.asarray(model.u_min), jnp.asarray(model.u_max)
+    lo, hi = jnp.asarray(model.u_min)[None, :], jnp.asarray(model.u_max)[None, :]
     tol = 1e-9 * (hi - lo)
     at_limit = jnp.any((records.c >= hi - tol) | (records.c <= lo + tol), axis=1) & scored
     out["saturation_fraction"] = jnp.sum(at_limit) / jnp.maximum(n, 1)
