@@ -332,9 +332,11 @@ def _save(out_dir, name, sc, res, m, status: Status):
 
 
 def _summary_table(rows: list[dict]) -> str:
+    units = next((r["position_units"] for r in rows if r.get("position_units")), "")
+    pu = f" [{units}]" if units else ""
     cols = [("controller", "controller", "{}"), ("cost", "cost", "{:.1f}"), ("crashed", "crashed", "{}"),
-            ("crash_time_s", "crash t [s]", "{:.2f}"), ("rms_position_error_ft", "rms pos err [ft]", "{:.2f}"),
-            ("max_position_error_ft", "max pos err [ft]", "{:.2f}"), ("control_effort", "effort [rad^2 s]", "{:.4f}"),
+            ("crash_time_s", "crash t [s]", "{:.2f}"), ("rms_position_error", f"rms pos err{pu}", "{:.2f}"),
+            ("max_position_error", f"max pos err{pu}", "{:.2f}"), ("control_effort", "effort [u^2 s]", "{:.4f}"),
             ("run_seconds", "run [s]", "{:.2f}"), ("compile_seconds", "compile [s]", "{:.1f}")]
     head = "| " + " | ".join(c[1] for c in cols) + " |"
     sep = "|" + "|".join("---" for _ in cols) + "|"
@@ -433,21 +435,10 @@ def cmd_trim(a, status: Status) -> int:
     setup_jax(a, status)
     rep = a.system_obj.trim_report(a.speed, a.altitude, status=status)
     code = EXIT_OK if rep["converged"] else EXIT_FAILED
-    if a.json or "controls_deg" not in rep:
+    if a.json or a.system_obj.trim_format is None:
         print(json.dumps(rep, indent=2))
-        return code
-    c = rep["controls_deg"]
-    f = rep["flapping_deg"]
-    print(f"Trim at {rep['speed_ftps']:.1f} ft/s, {rep['altitude_ft']:.0f} ft  "
-          f"(converged: {rep['converged']}, residual {rep['residual_norm']:.1e})")
-    print(f"  controls [deg]  theta0(0.75R) {c['theta0']:7.3f}  theta1c {c['theta1c']:7.3f}  "
-          f"theta1s {c['theta1s']:7.3f}  thetaT {c['thetaT']:7.3f}")
-    print(f"  attitude [deg]  theta {rep['theta_deg']:7.3f} (nose up +)  phi {rep['phi_deg']:7.3f} (right wing down +)")
-    print(f"  flapping [deg]  beta0 {f['beta0']:7.3f}  beta1c {f['beta1c']:7.3f}  beta1s {f['beta1s']:7.3f}")
-    print(f"  inflow          lambda0 {rep['lambda0']:.5f}  (momentum sqrt(CT/2) {rep['lambda0_momentum']:.5f})  "
-          f"lambda1c {rep['lambda1c']:.5f}  lambda1s {rep['lambda1s']:.5f}")
-    print(f"  power           {rep['power_hp']:.0f} hp (main {rep['power_main_hp']:.0f}, tail {rep['power_tail_hp']:.0f})  "
-          f"thrust main {rep['thrust_main_lb']:.0f} lb, tail {rep['thrust_tail_lb']:.0f} lb")
+    else:
+        print(a.system_obj.trim_format(rep))
     if not rep["converged"]:
         print(f"mpnc trim: error: trim did not converge (residual {rep['residual_norm']:.1e})", file=sys.stderr)
     return code

@@ -70,7 +70,8 @@ class System:
     (default: all of ``mpnc_jax.scenario.CONTROLLERS`` that the task supports).
     trim_report: optional ``trim_report(speed, altitude, status) -> dict`` for ``mpnc trim``;
     trim_check: optional ``trim_check(speed, altitude)`` raising ``ValueError`` on a point
-    outside the model's envelope (run before any work).
+    outside the model's envelope (run before any work); trim_format: optional
+    ``trim_format(report) -> str`` (the human-readable report; JSON otherwise).
     perturbation: optional ``perturbation(scenario, wind, uncertainty) -> Perturbation``
     for Monte Carlo (``mpnc_jax.montecarlo``); wind_levels: the names ``wind`` accepts.
     """
@@ -82,6 +83,7 @@ class System:
     controllers: tuple = ("lq", "lq-heading", "sdre", "mpnc")
     trim_report: Callable | None = None
     trim_check: Callable | None = None
+    trim_format: Callable | None = None
     perturbation: Callable | None = None
     wind_levels: tuple = ("none",)
 

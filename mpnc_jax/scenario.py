@@ -20,7 +20,7 @@ delta-bar-delta rates follow the cost's curvature in the controls,
     learning_rate = DBD_GAIN / (N * mean_i(R_ii * u_scale_i^2)),  kappa = learning_rate / 10,
     max_rate = 50 * learning_rate,
 
-with ``N`` the horizon and ``DBD_GAIN = 8.05e-4`` chosen so that the helicopter's
+with ``N`` the horizon and ``DBD_GAIN = 1.6125e-3`` chosen so that the helicopter's
 measured rate (2e-6 at its default weights, horizon 25) is reproduced. A plant
 package may pass its own tuned :class:`~mpnc_jax.mpnc.optim.Optimizer` instead.
 """
@@ -47,7 +47,7 @@ __all__ = ["CONTROLLERS", "DBD_GAIN", "Scenario", "build_scenario", "default_opt
 CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc")
 
 #: Calibration of the default delta-bar-delta rate (module docstring).
-DBD_GAIN = 8.05e-4
+DBD_GAIN = 1.6125e-3
 
 
 class Scenario(NamedTuple):

@@ -26,6 +26,21 @@ def _trim_report(speed: float, altitude: float, status=None) -> dict:
     return trim_report(HelicopterParams(), speed, altitude, status=status)
 
 
+def _trim_format(rep: dict) -> str:
+    c, f = rep["controls_deg"], rep["flapping_deg"]
+    return "\n".join([
+        f"Trim at {rep['speed_ftps']:.1f} ft/s, {rep['altitude_ft']:.0f} ft  "
+        f"(converged: {rep['converged']}, residual {rep['residual_norm']:.1e})",
+        f"  controls [deg]  theta0(0.75R) {c['theta0']:7.3f}  theta1c {c['theta1c']:7.3f}  "
+        f"theta1s {c['theta1s']:7.3f}  thetaT {c['thetaT']:7.3f}",
+        f"  attitude [deg]  theta {rep['theta_deg']:7.3f} (nose up +)  phi {rep['phi_deg']:7.3f} (right wing down +)",
+        f"  flapping [deg]  beta0 {f['beta0']:7.3f}  beta1c {f['beta1c']:7.3f}  beta1s {f['beta1s']:7.3f}",
+        f"  inflow          lambda0 {rep['lambda0']:.5f}  (momentum sqrt(CT/2) {rep['lambda0_momentum']:.5f})  "
+        f"lambda1c {rep['lambda1c']:.5f}  lambda1s {rep['lambda1s']:.5f}",
+        f"  power           {rep['power_hp']:.0f} hp (main {rep['power_main_hp']:.0f}, tail {rep['power_tail_hp']:.0f})  "
+        f"thrust main {rep['thrust_main_lb']:.0f} lb, tail {rep['thrust_tail_lb']:.0f} lb"])
+
+
 def _perturbation(scenario, wind, uncertainty: float):
     from mpnc_jax.systems.helicopter.disturbed import helicopter_perturbation
 
@@ -41,6 +56,7 @@ SYSTEM = System(
                          f"peaks at {paper_max_speed():.1f} ft/s"),
     trim_report=_trim_report,
     trim_check=check_trim_point,
+    trim_format=_trim_format,
     perturbation=_perturbation,
     wind_levels=tuple(WIND_LEVELS),
 )
