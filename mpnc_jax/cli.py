@@ -262,6 +262,10 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
     m.update({"system": sc.name, "controller": name, "speed": speed_of(sc),
               "wall_seconds": wall, "run_seconds": res.wall_seconds, "compile_seconds": res.compile_seconds,
               "n_steps": sc.n_steps, "dt_s": sc.plant.dt})
+    if ctrl.plans:
+        m["training"] = training_health(res.plan_info)
+        for line in m["training"]["warnings"]:
+            print(f"mpnc: warning: {name}: {line}", file=sys.stderr)
     if name == "mpnc":
         m["mpnc"] = dict(mpnc_opts)
         lat = np.asarray(res.update_seconds)
@@ -275,6 +279,39 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
     if out_dir:
         _save(out_dir, name, sc, res, m, status)
     return res, m
+
+
+#: A training cost this many times the first update's is reported as divergence.
+DIVERGENCE_GROWTH = 1e3
+
+
+def training_health(plan_info) -> dict:
+    """Skipped / non-finite training epochs and cost growth of a planning controller's flight.
+
+    ``plan_info``: per-update info with ``train_costs (U, E)`` and ``train_ok (U, E)``.
+    ``diverged`` is True when any epoch was skipped (non-finite cost or gradient) or the
+    training cost grew by more than ``DIVERGENCE_GROWTH`` over the first update's;
+    ``warnings`` are one-line messages for the CLI.
+    """
+    import numpy as np
+
+    if not isinstance(plan_info, dict) or "train_costs" not in plan_info:
+        return {"diverged": False, "warnings": []}
+    costs = np.asarray(plan_info["train_costs"], dtype=float)
+    ok = np.asarray(plan_info["train_ok"], dtype=bool)
+    skipped = int((~ok).sum())
+    nonfinite = int((~np.isfinite(costs)).sum())
+    first = costs.reshape(-1)[0] if costs.size else float("nan")
+    finite = costs[np.isfinite(costs)]
+    growth = float(finite.max() / first) if finite.size and np.isfinite(first) and first > 0 else float("nan")
+    warnings = []
+    if skipped:
+        warnings.append(f"{skipped} of {ok.size} training epochs skipped (non-finite cost or gradient)")
+    if np.isfinite(growth) and growth > DIVERGENCE_GROWTH:
+        warnings.append(f"training cost grew {growth:.3g}x over the first update's ({first:.3g}): diverging; "
+                        "lower the optimizer rates or raise alpha's SDRE share")
+    return {"skipped_epochs": skipped, "nonfinite_costs": nonfinite, "epochs": int(ok.size),
+            "cost_growth": growth, "diverged": bool(warnings), "warnings": warnings}
 
 
 def speed_of(sc):

@@ -196,3 +196,14 @@ def test_benchmark_help_says_what_it_measures(name, capsys):
     doc = __import__(REGISTRY[name], fromlist=["_"]).__doc__.strip().splitlines()[0]
     assert doc in text                       # what it measures, from the module's own docstring
     assert "--quick" in text and "--out" in text
+
+
+def test_training_divergence_is_reported_not_silent():
+    ok = cli.training_health({"train_costs": np.array([[10.0, 8.0], [7.0, 6.0]]),
+                              "train_ok": np.ones((2, 2), bool)})
+    assert not ok["diverged"] and ok["warnings"] == [] and ok["skipped_epochs"] == 0
+    bad = cli.training_health({"train_costs": np.array([[10.0, 8.0], [3e5, np.nan]]),
+                               "train_ok": np.array([[True, True], [True, False]])})
+    assert bad["diverged"] and bad["skipped_epochs"] == 1 and bad["nonfinite_costs"] == 1
+    assert bad["cost_growth"] == pytest.approx(3e4)
+    assert any("skipped" in w for w in bad["warnings"]) and any("grew" in w for w in bad["warnings"])
