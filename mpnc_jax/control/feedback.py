@@ -10,7 +10,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.linalg.riccati import solve_dare_certified
 from mpnc_jax.control.sdre import SDRE

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpnc_jax.systems.rotations import euler321_body_to_world
 from mpnc_jax.linalg.discretize import discretize, expm
 from mpnc_jax.linalg.solve import gj_solve
 from mpnc_jax.systems.helicopter.params import HelicopterParams
@@ -69,7 +70,7 @@ __all__ = [
     "N_X", "N_TRUTH",
     "IU", "IW", "IQ", "ITHETA", "IV", "IP", "IPHI", "IR", "IPSI", "IX", "IY", "IZ",
     "TRUTH_TO_CONTROLLER", "TRUTH_FAST",
-    "controller_state", "rotation_body_to_ned", "safe_sinc", "inertia_coefficients",
+    "controller_state", "residualize", "rotation_body_to_ned", "safe_sinc", "inertia_coefficients",
     "drift6", "sdc_A", "sdc_Phi", "design_sdc",
     "quasi_steady_input", "quasi_steady_gamma",
 ]
@@ -106,15 +107,8 @@ def _check_vector(name: str, x, n: int) -> jax.Array:
 
 
 def safe_sinc(a: jax.Array) -> jax.Array:
-    """``sin(a)/a``, exactly 1 at 0, finite value and derivatives everywhere.
-
-    Double-``where``: the division never sees a = 0, so its (discarded)
-    gradient branch is finite too.
-    """
-    small = jnp.abs(a) < _SMALL
-    a_safe = jnp.where(small, jnp.ones_like(a), a)
-    a2 = a * a
-    return jnp.where(small, 1.0 - a2 / 6.0 + a2 * a2 / 120.0, jnp.sin(a_safe) / a_safe)
+    """``sin(a)/a`` (1 at 0): ``jnp.sinc(a / pi)``, whose derivatives JAX defines at 0."""
+    return jnp.sinc(a / jnp.pi)
 
 
 def _cosm1_over(a: jax.Array) -> jax.Array:
@@ -131,19 +125,8 @@ def controller_state(s: jax.Array) -> jax.Array:
     return s[TRUTH_TO_CONTROLLER]
 
 
-def rotation_body_to_ned(psi, theta, phi) -> jax.Array:
-    """Direction cosine matrix ``R_nb (3, 3)`` of the 3-2-1 Euler angles (rad).
-
-    ``v_ned = R_nb @ v_body``; ``R_nb = Rz(psi) Ry(theta) Rx(phi)``.
-    """
-    cps, sps = jnp.cos(psi), jnp.sin(psi)
-    cth, sth = jnp.cos(theta), jnp.sin(theta)
-    cph, sph = jnp.cos(phi), jnp.sin(phi)
-    return jnp.stack([
-        jnp.stack([cth * cps, sph * sth * cps - cph * sps, cph * sth * cps + sph * sps]),
-        jnp.stack([cth * sps, sph * sth * sps + cph * cps, cph * sth * sps - sph * cps]),
-        jnp.stack([-sth, sph * cth, cph * cth]),
-    ])
+#: ``R_nb (3, 3)`` of the 3-2-1 Euler angles: ``v_ned = R_nb @ v_body`` (the shared rotation).
+rotation_body_to_ned = euler321_body_to_world
 
 
 def inertia_coefficients(params: HelicopterParams) -> jax.Array:
@@ -312,12 +295,23 @@ def quasi_steady_input(A_full: jax.Array, B_full: jax.Array, slow_idx) -> jax.Ar
     if B_full.ndim != 2 or B_full.shape[0] != n:
         raise ValueError(f"quasi_steady_input: B_full must be ({n}, m), got {B_full.shape}")
     slow, fast = _split_indices(n, slow_idx)
-    B_s = B_full[slow]
+    return residualize(A_full, B_full, slow, fast)[1]
+
+
+def residualize(A, B, slow, fast) -> tuple[jax.Array, jax.Array]:
+    """Quasi-steady reduction onto the ``slow`` indices with the ``fast`` ones in equilibrium.
+
+    ``A_r = A_ss - A_sf A_ff^-1 A_fs``, ``B_r = B_s - A_sf A_ff^-1 B_f`` (static index
+    arrays; states in neither set are dropped). One pure-jnp solve (``gj_solve``).
+    """
+    slow, fast = np.asarray(slow), np.asarray(fast)
+    A_ss, B_s = A[np.ix_(slow, slow)], B[slow]
     if fast.size == 0:
-        return B_s
-    A_sf = A_full[np.ix_(slow, fast)]
-    A_ff = A_full[np.ix_(fast, fast)]
-    return B_s - A_sf @ gj_solve(A_ff, B_full[fast])
+        return A_ss, B_s
+    A_sf = A[np.ix_(slow, fast)]
+    X = gj_solve(A[np.ix_(fast, fast)], jnp.concatenate([A[np.ix_(fast, slow)], B[fast]], axis=1))
+    n = slow.size
+    return A_ss - A_sf @ X[:, :n], B_s - A_sf @ X[:, n:]
 
 
 def quasi_steady_gamma(A_full: jax.Array, B_full: jax.Array, slow_idx, A_design: jax.Array,

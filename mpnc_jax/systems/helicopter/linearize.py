@@ -10,10 +10,10 @@ hot path (see HELPER_COMMON: batched-LU deadlock).
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.systems.helicopter import truth
+from mpnc_jax.systems.helicopter.design import residualize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 RIGID_IDX = tuple(range(12))  # u v w p q r phi theta psi x y z
@@ -50,16 +50,6 @@ def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Arra
 def linearize_step(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Jacobians of the one-sample map ``step``: ``Phi`` (26, 26), ``Gamma`` (26, 4)."""
     return jax.jacfwd(truth.step, argnums=(1, 2))(p, s, c)
-
-
-def residualize(A, B, slow, fast):
-    """Quasi-steady reduction onto ``slow`` indices with ``fast`` indices in equilibrium."""
-    slow, fast = np.asarray(slow), np.asarray(fast)
-    A11, A12 = A[np.ix_(slow, slow)], A[np.ix_(slow, fast)]
-    A21, A22 = A[np.ix_(fast, slow)], A[np.ix_(fast, fast)]
-    X = jnp.linalg.solve(A22, jnp.concatenate([A21, B[fast]], axis=1))
-    n = slow.size
-    return A11 - A12 @ X[:, :n], B[slow] - A12 @ X[:, n:]
 
 
 def rigid_body_linearization(p: HelicopterParams, s: jax.Array, c: jax.Array):

@@ -34,6 +34,7 @@ from mpnc_jax.systems.helicopter.airframe import airframe
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 from mpnc_jax.systems.helicopter.rotor import main_rotor
 from mpnc_jax.systems.helicopter.tail import tail_rotor
+from mpnc_jax.systems.rotations import euler321_body_to_world
 
 N_STATE = 26
 N_U = 4
@@ -66,14 +67,7 @@ def density(p: HelicopterParams, z) -> jnp.ndarray:
 
 def ned_to_body(s: jax.Array, w_ned: jax.Array) -> jax.Array:
     """``R_nb^T w_ned``: an NED vector (3,) in body axes at the attitude of state ``s``."""
-    sph, cph = jnp.sin(s[6]), jnp.cos(s[6])
-    sth, cth = jnp.sin(s[7]), jnp.cos(s[7])
-    sps, cps = jnp.sin(s[8]), jnp.cos(s[8])
-    return jnp.stack([
-        cth * cps * w_ned[0] + cth * sps * w_ned[1] - sth * w_ned[2],
-        (sph * sth * cps - cph * sps) * w_ned[0] + (sph * sth * sps + cph * cps) * w_ned[1] + sph * cth * w_ned[2],
-        (cph * sth * cps + sph * sps) * w_ned[0] + (cph * sth * sps - sph * cps) * w_ned[1] + cph * cth * w_ned[2],
-    ])
+    return euler321_body_to_world(s[8], s[7], s[6]).T @ w_ned
 
 
 def _loads(p: HelicopterParams, s, wind_ned=None):
@@ -99,7 +93,6 @@ def deriv(p: HelicopterParams, s: jax.Array, c: jax.Array, wind_ned: jax.Array |
     phi, th, psi = s[6], s[7], s[8]
     sph, cph = jnp.sin(phi), jnp.cos(phi)
     sth, cth = jnp.sin(th), jnp.cos(th)
-    sps, cps = jnp.sin(psi), jnp.cos(psi)
     m, g = p.mass, p.g
 
     udot = F[0] / m - g * sth - (qr * w - rr * v)
@@ -121,10 +114,8 @@ def deriv(p: HelicopterParams, s: jax.Array, c: jax.Array, wind_ned: jax.Array |
     thdot = qr * cph - rr * sph
     psidot = (qr * sph + rr * cph) / cth
 
-    # NED position rate C_bn v, C_bn = Rz(psi) Ry(theta) Rx(phi)
-    xdot = (cth * cps * u + (sph * sth * cps - cph * sps) * v + (cph * sth * cps + sph * sps) * w)
-    ydot = (cth * sps * u + (sph * sth * sps + cph * cps) * v + (cph * sth * sps - sph * cps) * w)
-    zdot = -sth * u + sph * cth * v + cph * cth * w
+    # NED position rate R_nb v, R_nb = Rz(psi) Ry(theta) Rx(phi)
+    xdot, ydot, zdot = euler321_body_to_world(psi, th, phi) @ jnp.stack([u, v, w])
 
     lim = control_limits(p).astype(s.dtype)
     cmd = jnp.clip(c, -lim, lim)
