@@ -34,6 +34,7 @@ ENTRY_POINT_GROUP = "mpnc_jax.systems"
 #: so that they are found from a source checkout that was never installed).
 BUILTIN = {
     "helicopter": "mpnc_jax.systems.helicopter.app:SYSTEM",
+    "quadrotor": "mpnc_jax.systems.quadrotor.app:SYSTEM",
     "cartpole": "mpnc_jax.systems.cartpole.app:SYSTEM",
 }
 
