@@ -527,7 +527,7 @@ def test_truth_plant_keeps_the_model_trim_and_box(sc):
 
 def test_mpnc_from_the_generic_factory_uses_the_box_and_the_carried_over_rates(sc):
     ctrl = make_controller("mpnc", sc)
-    assert ctrl.cfg.hidden == 50 and ctrl.cfg.alpha == 0.7          # MPNC_DEFAULTS over the generic 200
+    assert ctrl.cfg.hidden == 200 and ctrl.cfg.alpha == 0.7 and ctrl.cfg.horizon == 25   # the generic defaults
     assert make_controller("mpnc", sc, hidden=12).cfg.hidden == 12   # explicit options win
     half_span = 0.5 * (np.asarray(sc.plant.u_max) - np.asarray(sc.plant.u_min))
     np.testing.assert_allclose(np.asarray(ctrl.policy.u_scale), half_span, rtol=1e-14)

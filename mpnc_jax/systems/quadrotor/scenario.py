@@ -12,7 +12,7 @@ then in squared tolerated errors per sample, summed over the flight.
 Controllers come from the generic factory (:func:`mpnc_jax.scenario.make_controller`):
 ``lq``, ``lq-heading``, ``sdre``, ``mpnc``. This module adds the network features
 (:func:`quadrotor_features`, :data:`Z_SCALE`), the measured MPNC rates
-(:data:`QUADROTOR_OPTIMIZER`) and ``mpnc_defaults`` (``hidden = 50``).
+(:func:`quadrotor_optimizer`).
 """
 from __future__ import annotations
 
@@ -97,12 +97,16 @@ def quadrotor_optimizer(model: QuadrotorPlant, weights: CostWeights | None = Non
 #: The carried-over rates for the default Crazyflie (equal settings share compiled programs).
 QUADROTOR_OPTIMIZER = quadrotor_optimizer(hover_plant())
 
-#: The quadrotor's MPNC defaults over the generic ones (explicit options win).
-#: ``hidden = 50``: on the full path (level 3, key 0) 200 neurons lowered the flight cost
-#: by only 3 % (78.0 against 80.2, quadrotor branch). ``alpha = 0.7`` (the paper's) is kept:
-#: the untrained network gives ~0, and 0.3 of the hover LQ gain still stabilizes the design
-#: model at hover (closed-loop spectral radius 0.967 against 0.929 with the full gain).
-MPNC_DEFAULTS = {"hidden": 50}
+#: The quadrotor's MPNC defaults over the generic ones: none. The generic defaults (200
+#: neurons, 25/5, 10 epochs, level 3, alpha 0.7, cost-to-go) fly the whole path (``mpnc
+#: compare``). 50 neurons do nearly as well (quadrotor branch, level 3, key 0, output scale
+#: ``U_MAX``: flight cost 80.2 against 78.0 with 200), but a ``hidden`` entry here would also
+#: override an explicit ``--hidden`` (``mpnc_jax.scenario.mpnc_controller`` cannot tell an
+#: explicit keyword from its default), so it is not set. ``alpha = 0.7`` suits the
+#: quadrotor: the untrained network gives ~0, and 0.3 of the hover LQ gain still stabilizes
+#: the design model at hover (closed-loop spectral radius 0.967 against 0.929 with the
+#: full gain).
+MPNC_DEFAULTS: dict = {}
 
 
 @jax.jit
