@@ -182,23 +182,23 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     _, sc, sys_settings = load_scenario(a.system, a.speed)
     steps_s = a.steps if a.steps is not None else "all"
     base = {**sys_settings, "steps": steps_s}
-    # row keys: the system and samples, so that runs of two systems never mix on resume
-    steps_s = f"{steps_s}|" + "|".join(f"{k}={v}" for k, v in sys_settings.items())
+    # row keys: the samples and the system, so that runs of two systems never mix on resume
+    key_s = f"{steps_s}|" + "|".join(f"{k}={v}" for k, v in sys_settings.items())
     store = RowStore(out, "flight", progress_desc="flight", total=6)
     number = 20 if quick else 500
-    r_step = store.run(f"truth step|{steps_s}", {"task": "truth step jit(plant.step)", **base},
+    r_step = store.run(f"truth step|{key_s}", {"task": "truth step jit(truth.step)", **base},
                        lambda: step_row(sc, number, a.repeats if quick else 7))
-    r_one = store.run(f"sdre single|{steps_s}", {"task": "SDRE flight jit(fly_scan)", **base},
+    r_one = store.run(f"sdre single|{key_s}", {"task": "SDRE flight jit(fly_scan)", **base},
                       lambda: single_row(sc, a.steps, a.repeats))
     n_dev = len(jax.devices())
-    r_batch = store.run(f"sdre batch|{steps_s}|{a.batch}|devices={n_dev}",
+    r_batch = store.run(f"sdre batch|{key_s}|{a.batch}|devices={n_dev}",
                         {"task": f"SDRE batch vmap(fly_scan) B={a.batch} on {n_dev} device(s)", **base},
                         lambda: batch_row(sc, a.steps, a.batch, a.repeats))
     # context: the same single flight and batch with the constant-gain LQ controller
     # (no SDC evaluation, no Riccati solve): how far batching goes without the DARE
-    r_lq1 = store.run(f"lq single|{steps_s}", {"task": "context: LQ flight jit(fly_scan) (no Riccati)", **base},
+    r_lq1 = store.run(f"lq single|{key_s}", {"task": "context: LQ flight jit(fly_scan) (no Riccati)", **base},
                       lambda: single_row(sc, a.steps, a.repeats, controller="lq"))
-    r_lqb = store.run(f"lq batch|{steps_s}|{a.batch}|devices={n_dev}",
+    r_lqb = store.run(f"lq batch|{key_s}|{a.batch}|devices={n_dev}",
                       {"task": f"context: LQ batch B={a.batch} on {n_dev} device(s)", **base},
                       lambda: batch_row(sc, a.steps, a.batch, a.repeats, controller="lq"))
     notes = []
@@ -209,7 +209,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     except ImportError as exc:
         has_peer, why = False, f"python-control not installed ({exc}); pip install -e '.[peers]'"
     if has_peer:
-        r_peer = store.run(f"peer python-control|{steps_s}",
+        r_peer = store.run(f"peer python-control|{key_s}",
                            {"task": "python-control loop (control.dlqr per step)", **base},
                            lambda: peer_row(sc, a.steps))
     else:
