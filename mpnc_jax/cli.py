@@ -161,13 +161,18 @@ def prepare_out(path: str | None) -> str | None:
 
 
 def _check_mpnc_options(a) -> None:
-    if not (math.isfinite(a.alpha) and 0.0 <= a.alpha <= 1.0):
+    from mpnc_jax.scenario import mpnc_defaults
+
+    if a.alpha is not None and not (math.isfinite(a.alpha) and 0.0 <= a.alpha <= 1.0):
         raise UsageError(f"--alpha must lie in [0, 1], got {a.alpha}")
     for k in ("hidden", "horizon", "update", "epochs"):
-        if getattr(a, k) < 1:
+        if getattr(a, k) is not None and getattr(a, k) < 1:
             raise UsageError(f"--{k} must be >= 1, got {getattr(a, k)}")
-    if a.horizon < a.update:
-        raise UsageError(f"--horizon ({a.horizon}) must be >= --update ({a.update})")
+    d = mpnc_defaults()   # the system's own defaults are checked again when the controller is built
+    horizon = d["horizon"] if a.horizon is None else a.horizon
+    update = d["update"] if a.update is None else a.update
+    if horizon < update:
+        raise UsageError(f"--horizon ({horizon}) must be >= --update ({update})")
 
 
 def _check_flight_speed(a) -> None:
@@ -219,8 +224,9 @@ def _scenario(a, status: Status):
 
 
 def _mpnc_options(a) -> dict:
+    """The MPNC options given on the command line (None: the system's default)."""
     return dict(level=a.level, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
-                alpha=a.alpha, cost_to_go=not a.no_cost_to_go, seed=a.seed)
+                alpha=a.alpha, cost_to_go=False if a.no_cost_to_go else None, seed=a.seed)
 
 
 def _write_json(path: str, obj) -> None:
@@ -267,7 +273,12 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
         for line in m["training"]["warnings"]:
             print(f"mpnc: warning: {name}: {line}", file=sys.stderr)
     if name == "mpnc":
-        m["mpnc"] = dict(mpnc_opts)
+        from mpnc_jax.mpnc.jacobians import LEVELS
+
+        cfg = ctrl.cfg
+        m["mpnc"] = {"level": next((k for k, v in LEVELS.items() if type(ctrl.strategy) is v), None),
+                     "hidden": cfg.hidden, "horizon": cfg.horizon, "update": cfg.update, "epochs": cfg.epochs,
+                     "alpha": float(cfg.alpha), "cost_to_go": bool(cfg.use_cost_to_go), "seed": mpnc_opts.get("seed", 0)}
         lat = np.asarray(res.update_seconds)
         m["update_latency_s"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                                  "max": float(lat.max()), "n": int(lat.size)}
@@ -563,13 +574,18 @@ def _system_arg(p: argparse.ArgumentParser) -> None:
 def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
     from mpnc_jax.mpnc.jacobians import LEVELS
 
-    g = p.add_argument_group("MPNC options (controller mpnc)")
-    g.add_argument("--level", default="3", choices=list(LEVELS), help="Jacobian strategy / simplification level")
-    g.add_argument("--hidden", type=int, default=200, help="hidden neurons")
-    g.add_argument("--horizon", type=int, default=25, help="horizon N in samples")
-    g.add_argument("--update", type=int, default=5, help="update interval in samples")
-    g.add_argument("--epochs", type=int, default=10, help="training epochs per update")
-    g.add_argument("--alpha", type=float, default=0.7, help="NN share alpha in [0, 1]")
+    from mpnc_jax.scenario import mpnc_defaults
+
+    d = mpnc_defaults()
+    sys_d = " (default: the system's; otherwise {})"
+    g = p.add_argument_group("MPNC options (controller mpnc; defaults: the system's own, else the paper's)")
+    g.add_argument("--level", default=None, choices=list(LEVELS),
+                   help="Jacobian strategy / simplification level" + sys_d.format(d["level"]))
+    g.add_argument("--hidden", type=int, default=None, help="hidden neurons" + sys_d.format(d["hidden"]))
+    g.add_argument("--horizon", type=int, default=None, help="horizon N in samples" + sys_d.format(d["horizon"]))
+    g.add_argument("--update", type=int, default=None, help="update interval in samples" + sys_d.format(d["update"]))
+    g.add_argument("--epochs", type=int, default=None, help="training epochs per update" + sys_d.format(d["epochs"]))
+    g.add_argument("--alpha", type=float, default=None, help="NN share alpha in [0, 1]" + sys_d.format(d["alpha"]))
     g.add_argument("--no-cost-to-go", action="store_true", help="drop the SDRE cost-to-go e'P(x)e")
     g.add_argument("--seed", type=int, default=0, help="PRNG seed of the network initialization")
 

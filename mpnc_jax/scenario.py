@@ -139,11 +139,24 @@ def default_optimizer(model, weights: CostWeights, horizon: int, u_scale=None) -
                                          "max_rate": 50.0 * lr})
 
 
-def mpnc_controller(sc: Scenario, *, level="3", hidden: int = 200, horizon: int = 25, update: int = 5,
-                    epochs: int = 10, alpha: float = 0.7, cost_to_go: bool = True, seed: int = 0,
-                    optimizer=None, **overrides):
-    """MPNC for scenario ``sc`` (defaults: the paper's 200 neurons, 25/5, 10 epochs, level 3,
-    alpha 0.7, cost-to-go), overridden by ``sc.mpnc_defaults`` and then by explicit keywords.
+def mpnc_defaults() -> dict:
+    """The MPNC defaults, read from their one source (:class:`~mpnc_jax.mpnc.train.MPNCConfig`'s
+    field defaults; level 3): the paper's 200 neurons, horizon 25 / update 5, 10 epochs,
+    alpha 0.7, cost-to-go on."""
+    import dataclasses
+
+    from mpnc_jax.mpnc.train import MPNCConfig
+
+    f = {x.name: x.default for x in dataclasses.fields(MPNCConfig)}
+    return dict(level="3", hidden=f["hidden"], horizon=f["horizon"], update=f["update"], epochs=f["epochs"],
+                alpha=f["alpha"], cost_to_go=f["use_cost_to_go"])
+
+
+def mpnc_controller(sc: Scenario, *, level=None, hidden: int | None = None, horizon: int | None = None,
+                    update: int | None = None, epochs: int | None = None, alpha: float | None = None,
+                    cost_to_go: bool | None = None, seed: int = 0, optimizer=None):
+    """MPNC for scenario ``sc``. Each option not given (None) comes from ``sc.mpnc_defaults``
+    (the plant's), else from :func:`mpnc_defaults` (the paper's).
 
     The network's initialization seed is the flight's PRNG key (``mpnc fly --seed``);
     ``seed`` is accepted for the CLI's option set and not used otherwise.
@@ -153,13 +166,12 @@ def mpnc_controller(sc: Scenario, *, level="3", hidden: int = 200, horizon: int 
     from mpnc_jax.mpnc.train import MPNCConfig
 
     del seed
-    opts = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
-                cost_to_go=cost_to_go)
-    opts.update({k: v for k, v in sc.mpnc_defaults.items() if k in opts and k not in overrides})
-    opts.update(overrides)
-    unknown = set(opts) - {"level", "hidden", "horizon", "update", "epochs", "alpha", "cost_to_go"}
+    given = dict(level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs, alpha=alpha,
+                 cost_to_go=cost_to_go)
+    unknown = set(sc.mpnc_defaults) - set(given)
     if unknown:
-        raise ValueError(f"mpnc_controller: unknown option(s) {sorted(unknown)}")
+        raise ValueError(f"mpnc_controller: scenario {sc.name!r} has unknown MPNC default(s) {sorted(unknown)}")
+    opts = {**mpnc_defaults(), **sc.mpnc_defaults, **{k: v for k, v in given.items() if v is not None}}
     cfg = MPNCConfig(hidden=int(opts["hidden"]), horizon=int(opts["horizon"]), update=int(opts["update"]),
                      epochs=int(opts["epochs"]), alpha=float(opts["alpha"]), use_cost_to_go=bool(opts["cost_to_go"]))
     if optimizer is None:
