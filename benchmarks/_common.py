@@ -418,8 +418,11 @@ def load_scenario(system: str = "helicopter", speed: float | None = None):
     (``system``, ``speed``, ``speed_units``; speed None for a system without one)."""
     from mpnc_jax import registry
 
-    sysm = registry.get(system)
-    sc = sysm.build(speed=speed)
+    try:
+        sysm = registry.get(system)
+        sc = sysm.build(speed=speed)
+    except ValueError as err:   # a bad --system or --speed: one line, no traceback
+        raise SystemExit(f"python -m benchmarks: error: {err}") from None
     if sysm.speed is None:
         settings = {"system": sysm.name, "speed": None, "speed_units": None}
     else:

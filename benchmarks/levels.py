@@ -109,14 +109,12 @@ def flops_check_note(check: dict) -> str:
 
 
 def plot(rows, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure   # no pyplot: no matplotlib backend is selected or changed
 
     ok = [r for r in rows if r.get("status") == "ok"]
     acc = next((r for r in ok if r["level"] == "accurate"), None)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.4))
+    fig = Figure(figsize=(15, 4.4))
+    ax = fig.subplots(1, 3)
     for r in ok:
         ax[0].scatter(r["seconds"], r["cost"], color="C0")
         ax[0].annotate(r["level"], (r["seconds"], r["cost"]), textcoords="offset points", xytext=(4, 4))
@@ -143,7 +141,6 @@ def plot(rows, path) -> None:
         a.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def options(quick: bool = False):
