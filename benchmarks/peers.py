@@ -11,7 +11,7 @@ the 20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epoc
   mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
 * ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
   with the chunked driver (per-update latency);
-* ``nmpc casadi``: :class:`mpnc_jax.baselines.nmpc_casadi.CasadiNMPC` (IPOPT,
+* ``nmpc casadi``: :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT,
   multiple shooting on the 6DOF design model, horizon 25, solved every sample, warm
   started) flown closed loop on the truth plant from a Python loop (helicopter only:
   another system gets a row ``skipped: helicopter only``);
@@ -269,10 +269,10 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
     (solves not reporting success) and ``statuses`` (count per IPOPT return status).
     Raises ImportError when casadi is not installed and ValueError for a scenario the
-    NMPC cannot model (:func:`mpnc_jax.baselines.nmpc_casadi.check_scenario`: the
+    NMPC cannot model (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the
     helicopter only).
     """
-    from mpnc_jax.baselines.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
+    from mpnc_jax.systems.helicopter.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
     from mpnc_jax.scenario import sdre_design
 
     check_scenario(sc)
@@ -419,7 +419,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     unless named), shooting; ``shooting-exact``, the shooting ablation with the exact
     gradient, runs only when named here).
     """
-    from mpnc_jax.baselines.nmpc_casadi import check_scenario
+    from mpnc_jax.systems.helicopter.nmpc_casadi import check_scenario
     from mpnc_jax.baselines.shooting import ShootingMPC
     from mpnc_jax.mpnc.jacobians import Exact, SDCJacobian
     from mpnc_jax.scenario import make_controller, mpnc_controller

@@ -46,7 +46,7 @@ def _random_states(n, seed=0):
 @pytest.fixture(scope="module")
 def casadi_model():
     pytest.importorskip("casadi")
-    from mpnc_jax.baselines import nmpc_casadi
+    from mpnc_jax.systems.helicopter import nmpc_casadi
 
     params = HelicopterParams()
     B_r = np.random.default_rng(3).normal(size=(12, 4)) * 2.0
@@ -245,7 +245,7 @@ def test_casadi_nmpc_solution_is_consistent(casadi_model):
 
 def test_casadi_nmpc_check_scenario_refuses_other_plants(pendulum_sc):
     """The NMPC models the helicopter only: any other scenario is refused by name, before casadi."""
-    from mpnc_jax.baselines import nmpc_casadi
+    from mpnc_jax.systems.helicopter import nmpc_casadi
 
     with pytest.raises(ValueError, match="helicopter"):
         nmpc_casadi.check_scenario(pendulum_sc)

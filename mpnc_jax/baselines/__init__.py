@@ -3,9 +3,8 @@
 * :mod:`mpnc_jax.baselines.shooting`: open-loop shooting MPC on the control
   sequence (a :class:`mpnc_jax.control.controller.Controller`, flies through
   :func:`mpnc_jax.flight.fly`; its gradient is one of MPNC's Jacobian strategies).
-* :mod:`mpnc_jax.baselines.nmpc_casadi`: CasADi + IPOPT multiple-shooting NMPC on
-  the 6DOF design model (optional dependency ``casadi``, imported lazily; a Python
-  object driven from a Python loop, not a jittable controller).
+The CasADi + IPOPT NMPC peer models the helicopter's 6DOF design model and lives with
+it: :mod:`mpnc_jax.systems.helicopter.nmpc_casadi`.
 """
 from mpnc_jax.baselines.shooting import ShootingMPC, ShootingState
 

@@ -78,7 +78,7 @@ def _casadi():
     try:
         import casadi
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
-        raise ImportError("mpnc_jax.baselines.nmpc_casadi needs casadi: pip install 'mpnc_jax[peers]'") from exc
+        raise ImportError("mpnc_jax.systems.helicopter.nmpc_casadi needs casadi: pip install 'mpnc_jax[peers]'") from exc
     return casadi
 
 
