@@ -248,21 +248,34 @@ def _plot_safely(status: Status, what: str, fn, *args, **kwargs) -> bool:
 
 
 # --- flights ---------------------------------------------------------------------------------
-def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True):
+def _prepare(name, sc, mpnc_opts):
+    """``(spec, key, jit_whole)`` of the flight of controller ``name`` on scenario ``sc``."""
     import jax
-    import numpy as np
 
-    from mpnc_jax.flight import flight_metrics, fly
     from mpnc_jax.scenario import flight_spec, make_controller
 
     ctrl = make_controller(name, sc, **(mpnc_opts if name == "mpnc" else {}))
-    spec = flight_spec(sc, ctrl)
-    chunked = bool(ctrl.plans)
-    key = jax.random.PRNGKey(int(mpnc_opts.get("seed", 0)))
+    return flight_spec(sc, ctrl), jax.random.PRNGKey(int(mpnc_opts.get("seed", 0))), not ctrl.plans
+
+
+def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepared=None, compiling=None):
+    """Fly one controller and write its results. ``prepared``: a :func:`_prepare` result;
+    ``compiling``: a future of its compile (:func:`mpnc_jax.flight.compile_flight`), waited for."""
+    import numpy as np
+
+    from mpnc_jax.flight import flight_metrics, fly
+
+    spec, key, jit_whole = prepared or _prepare(name, sc, mpnc_opts)
+    ctrl = spec.controller
+    compile_s = None
+    if compiling is not None:
+        compile_s = compiling.result()
     t0 = time.perf_counter()
-    res = fly(spec, sc.s0, key, progress=(name if (chunked and progress) else False), jit_whole=not chunked,
+    res = fly(spec, sc.s0, key, progress=(name if (not jit_whole and progress) else False), jit_whole=jit_whole,
               status=lambda msg: status(f"{name}: {msg}"))
     wall = time.perf_counter() - t0
+    if compile_s is not None:
+        res = res._replace(compile_seconds=compile_s)
     status(f"{name}: flown in {res.wall_seconds:.2f} s (compile {res.compile_seconds:.1f} s)")
     m = flight_metrics(res.records, res.final, spec)
     m.update({"system": sc.name, "controller": name, "speed": speed_of(sc),
@@ -432,10 +445,20 @@ def cmd_compare(a, status: Status) -> int:
     setup_jax(a, status)
     import numpy as np
 
+    import concurrent.futures
+
+    from mpnc_jax.flight import compile_flight
+
     sc = _scenario(a, status)
+    opts = _mpnc_options(a)
+    prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
+    status(f"compiling the programs of {', '.join(a.controllers)} concurrently")
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(a.controllers))
+    compiling = {n: pool.submit(compile_flight, p[0], sc.s0, p[1], jit_whole=p[2]) for n, p in prepared.items()}
+    pool.shutdown(wait=False)
     rows, results = [], {}
     for n in a.controllers:
-        res, m = _fly_one(n, sc, out, _mpnc_options(a), status)
+        res, m = _fly_one(n, sc, out, opts, status, prepared=prepared[n], compiling=compiling[n])
         rows.append(m)
         results[n] = res
         if out:   # the side-by-side file grows with every finished flight

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "jit"]
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "is_compiled", "jit"]
 
 _log = logging.getLogger("mpnc_jax")
 
@@ -129,6 +129,17 @@ _AOT_CACHE: dict = {}
 _AOT_LOCK = threading.Lock()
 
 
+def _aot_key(jitted, args) -> tuple:
+    leaves, treedef = jax.tree.flatten(args)
+    return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves))
+
+
+def is_compiled(jitted, *args) -> bool:
+    """Whether :func:`aot` already holds an executable of ``jitted`` for such ``args``."""
+    with _AOT_LOCK:
+        return _aot_key(jitted, args) in _AOT_CACHE
+
+
 def aot(jitted, *args) -> tuple[Any, float]:
     """Compile ``jitted`` for ``args`` ahead of time; return ``(executable, compile_seconds)``.
 
@@ -138,8 +149,7 @@ def aot(jitted, *args) -> tuple[Any, float]:
     structure (``executable(*args)``). Thread-safe; compiles of different programs
     may run concurrently (XLA compiles without the GIL).
     """
-    leaves, treedef = jax.tree.flatten(args)
-    key = (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves))
+    key = _aot_key(jitted, args)
     with _AOT_LOCK:
         hit = _AOT_CACHE.get(key)
     if hit is not None:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
-from mpnc_jax.compile import aot, jit
+from mpnc_jax.compile import aot, is_compiled, jit
 from mpnc_jax.control.controller import Observation, observe
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
@@ -224,6 +224,25 @@ def _compile_chunk_programs(spec: FlightSpec, fs: FlightState) -> tuple[Any, Any
     return plan_c, adv_c, (time.perf_counter() - t0) if (s_plan or s_adv) else 0.0
 
 
+def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool) -> float:
+    """Compile, ahead of :func:`fly`, every program ``fly(spec, s0, key, jit_whole=...)`` runs.
+
+    Returns the compile wall seconds (0 when already compiled in this process). Safe to
+    call from a worker thread, e.g. to compile one controller's programs while another
+    flies; the later :func:`fly` then reports ``compile_seconds`` 0.
+    """
+    s0 = check_initial_state(spec, s0)
+    key = jax.random.PRNGKey(0) if key is None else key
+    t0 = time.perf_counter()
+    if jit_whole:
+        _, seconds = aot(fly_scan_jit, spec, s0, key)
+        return seconds
+    init_c, comp_init = aot(init_jit, spec, s0, key)
+    fs = init_c(spec, s0, key)
+    _, _, comp_chunks = _compile_chunk_programs(spec, fs)
+    return (time.perf_counter() - t0) if (comp_init or comp_chunks) else 0.0
+
+
 def check_initial_state(spec: FlightSpec, s0) -> jax.Array:
     """``s0`` as an array after checking its shape ``(truth.n_state,)`` and finiteness (eager)."""
     s0 = jnp.asarray(s0)
@@ -257,13 +276,15 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
         jit_whole = not progress
     say = status or (lambda _msg: None)
     if jit_whole:
-        say("compiling the flight program")
+        if not is_compiled(fly_scan_jit, spec, s0, key):
+            say("compiling the flight program")
         compiled, comp_s = aot(fly_scan_jit, spec, s0, key)
         t1 = time.perf_counter()
         recs, pinfo, fs = jax.block_until_ready(compiled(spec, s0, key))
         return FlightResult(recs, pinfo, fs, None, time.perf_counter() - t1, comp_s)
 
-    say("compiling the controller update and flight-step programs")
+    if not is_compiled(init_jit, spec, s0, key):
+        say("compiling the controller update and flight-step programs")
     init_c, comp_init = aot(init_jit, spec, s0, key)
     fs = jax.block_until_ready(init_c(spec, s0, key))
     plan_c, adv_c, comp_chunks = _compile_chunk_programs(spec, fs)
