@@ -119,7 +119,7 @@ def test_discretize_vmaps_and_validates():
 
 
 def test_expm_wide_batch_takes_the_chunked_path():
-    """A vmapped batch above batching.CPU_CHUNK (150 > 64: padded chunks, unrolled Pade solve)
+    """A vmapped batch above RiccatiOptions.cpu_chunk (150 > 64: padded chunks, unrolled Pade solve)
     equals scipy item by item, including items needing different numbers of squarings."""
     rng = np.random.default_rng(5)
     scales = np.repeat(10.0 ** np.linspace(-3, 1.2, 15), 10)

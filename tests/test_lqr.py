@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.linalg as sl
 
 import mpnc_jax
@@ -66,8 +67,12 @@ def test_dlqr_under_jit_and_gradient_of_gain():
     assert abs(np.sum(np.asarray(g) * D) - fd) < 1e-6 * abs(fd)
 
 
-def test_dlqr_uncertified_returns_nan():
+def test_dlqr_uncertified_raises_eagerly_and_returns_nan_under_jit():
     A = np.diag([1.2, 0.5])
     B = np.array([[0.0], [1.0]])
-    K, P, E = mpnc_jax.dlqr(A, B, np.eye(2), np.eye(1))
+    with pytest.raises(mpnc_jax.linalg.RiccatiError, match="stabilizable"):
+        mpnc_jax.dlqr(A, B, np.eye(2), np.eye(1))
+    K, P, E = jax.jit(mpnc_jax.dlqr)(A, B, np.eye(2), np.eye(1))
     assert np.all(np.isnan(K)) and np.all(np.isnan(P)) and np.all(np.isnan(E))
+    sol = mpnc_jax.solve_dare_certified(A, B, np.eye(2), np.eye(1))
+    assert not bool(sol.ok)

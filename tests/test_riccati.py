@@ -311,12 +311,12 @@ def test_gradient_of_vmapped_batch_equals_per_item():
 
 
 def test_large_vmapped_batch_runs_in_chunks_and_matches_scipy():
-    """Batches above batching.CPU_CHUNK take the lax.map-over-chunks rule (padding
+    """Batches above RiccatiOptions.cpu_chunk take the lax.map-over-chunks rule (padding
     path: 150 = 2 x 64 + 22); results match scipy and the per-item solve, shared
     (unbatched) Q and R broadcast, and the batched gradient equals the per-item one."""
-    from mpnc_jax.linalg import batching
+    from mpnc_jax.linalg import DEFAULT_OPTIONS
 
-    assert batching.CPU_CHUNK is not None and 150 > batching.CPU_CHUNK
+    assert DEFAULT_OPTIONS.cpu_chunk is not None and 150 > DEFAULT_OPTIONS.cpu_chunk
     A, B, Q, R = batch(dare_system, "c2d", 21, 3, 1, count=150)
     sol = _vdare(A, B, Q, R)
     assert bool(np.all(sol.ok))
@@ -422,7 +422,8 @@ def test_value_errors(solver):
     Ra[0, 1] += 0.1
     with pytest.raises(ValueError, match="symmetric"):
         solver(A, B, Q, Ra)
-    with pytest.raises(ValueError, match="positive definite"):
+    # -R is indefinite: the CARE needs R > 0, the DARE R >= 0 (singular R is solved).
+    with pytest.raises(ValueError, match="positive (semi)?definite"):
         solver(A, B, Q, -R)
     An = A.copy()
     An[1, 1] = np.nan
@@ -522,27 +523,22 @@ def test_gj_solve_matches_numpy_and_vmaps():
     # Needs pivoting: zero leading entry.
     P = np.array([[0.0, 1.0], [1.0, 0.0]])
     np.testing.assert_allclose(gj_solve(P, np.array([2.0, 3.0])), [3.0, 2.0])
-    # Both code paths (loop: the default; unrolled: explicit or inside `unrolled()`).
-    from mpnc_jax.linalg.solve import unrolled
-
+    # Both code paths (loop: the default; unrolled: explicit, static argument).
     ref = np.linalg.solve(A[2], B[2])
     for unroll in (True, False):
         np.testing.assert_allclose(gj_solve(A[2], B[2], unroll=unroll), ref, rtol=1e-9, atol=1e-11)
 
-    def has_loop(f):
+    def has_loop(**kw):
         # A fresh lambda each time: make_jaxpr caches traces per function object.
-        text = str(jax.make_jaxpr(lambda a, b: f(a, b))(A[2], B[2]))
+        text = str(jax.make_jaxpr(lambda a, b: gj_solve(a, b, **kw))(A[2], B[2]))
         return re.search(r"\b(scan|while)\[", text) is not None
 
-    assert has_loop(gj_solve)
-    with unrolled():
-        assert not has_loop(gj_solve)
-    assert has_loop(gj_solve)
-    # Large n keeps the loop even inside `unrolled()`.
+    assert has_loop()
+    assert has_loop(unroll=False)
+    assert not has_loop(unroll=True)
     A40 = rng.normal(size=(40, 40))
     b40 = rng.normal(size=(40, 2))
-    with unrolled():
-        np.testing.assert_allclose(gj_solve(A40, b40), np.linalg.solve(A40, b40), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(gj_solve(A40, b40, unroll=True), np.linalg.solve(A40, b40), rtol=1e-8, atol=1e-10)
     assert not np.all(np.isfinite(gj_solve(np.zeros((2, 2)), np.ones(2))))
     with pytest.raises(ValueError):
         gj_solve(np.ones((2, 3)), np.ones(2))

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from mpnc_jax import pytree
 from mpnc_jax.linalg.lyapunov import solve_lyapunov, solve_stein
+from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.riccati import solve_care_certified, solve_dare_certified
 
 __all__ = ["SDREGain", "SDRE", "sdre_gain"]
@@ -53,16 +54,17 @@ class SDREGain(NamedTuple):
     ok: jax.Array
 
 
-def _fallback_cost(A, B, Q, R, K, discrete: bool) -> jax.Array:
+def _fallback_cost(A, B, Q, R, K, discrete: bool, options: RiccatiOptions) -> jax.Array:
     Acl = A - B @ K
     W = Q + K.T @ R @ K
-    P = solve_stein(Acl.T, W) if discrete else solve_lyapunov(Acl.T, W)
+    P = solve_stein(Acl.T, W, options=options) if discrete else solve_lyapunov(Acl.T, W, options=options)
     finite = jnp.all(jnp.isfinite(P))
     return jnp.where(finite, P, Q)
 
 
 def sdre_gain(sdc_fn: SDCFn, x: jax.Array, Q: jax.Array, R: jax.Array, *,
-              discrete: bool = True, fallback_K: jax.Array | None = None) -> SDREGain:
+              discrete: bool = True, fallback_K: jax.Array | None = None,
+              options: RiccatiOptions = DEFAULT_OPTIONS) -> SDREGain:
     """SDRE gain at state ``x``.
 
     Args:
@@ -72,6 +74,7 @@ def sdre_gain(sdc_fn: SDCFn, x: jax.Array, Q: jax.Array, R: jax.Array, *,
       discrete: static; True: DARE (discrete pair), False: CARE (continuous pair).
       fallback_K: optional (m, n) gain used where the solve is not certified
         (e.g. the LQR gain of the Jacobian at the origin).
+      options: static :class:`~mpnc_jax.linalg.RiccatiOptions` of the Riccati solve.
 
     Returns:
       :class:`SDREGain` ``(K, P, ok)``; see the module docstring for the fallback.
@@ -80,13 +83,13 @@ def sdre_gain(sdc_fn: SDCFn, x: jax.Array, Q: jax.Array, R: jax.Array, *,
     Q = jnp.asarray(Q)
     R = jnp.asarray(R)
     solve = solve_dare_certified if discrete else solve_care_certified
-    sol = solve(A, B, Q, R)
+    sol = solve(A, B, Q, R, options=options)
     if fallback_K is None:
         return SDREGain(sol.K, sol.P, sol.ok)
     fallback_K = jnp.asarray(fallback_K, sol.K.dtype)
     if fallback_K.shape != sol.K.shape:
         raise ValueError(f"sdre_gain: fallback_K must have shape {sol.K.shape}, got {fallback_K.shape}")
-    P_fb = _fallback_cost(A, B, Q.astype(sol.P.dtype), R.astype(sol.P.dtype), fallback_K, discrete)
+    P_fb = _fallback_cost(A, B, Q.astype(sol.P.dtype), R.astype(sol.P.dtype), fallback_K, discrete, options)
     # sol.K / sol.P are NaN where not ok but built with the double-where trick,
     # so the unselected branch has clean zero gradients.
     K = jnp.where(sol.ok, sol.K, fallback_K)
@@ -102,17 +105,19 @@ class SDRE(pytree.PyTreeNode):
       R: (m, m) control weight (leaf).
       fallback_K: optional (m, n) gain (leaf) or None.
       discrete: static bool; True for a discrete SDC pair (DARE).
+      options: static :class:`~mpnc_jax.linalg.RiccatiOptions` of the Riccati solves.
     """
 
     Q: jax.Array
     R: jax.Array
     fallback_K: jax.Array | None = None
     discrete: bool = pytree.field(pytree_node=False, default=True)
+    options: RiccatiOptions = pytree.field(pytree_node=False, default=DEFAULT_OPTIONS)
 
     def gain(self, sdc_fn: SDCFn, x: jax.Array) -> SDREGain:
         """:func:`sdre_gain` with this design's settings."""
         return sdre_gain(sdc_fn, x, self.Q, self.R, discrete=self.discrete,
-                         fallback_K=self.fallback_K)
+                         fallback_K=self.fallback_K, options=self.options)
 
     def control(self, sdc_fn: SDCFn, x: jax.Array, e: jax.Array) -> jax.Array:
         """SDRE feedback ``u_sd = -K(x) e`` (m,)."""

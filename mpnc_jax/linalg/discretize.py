@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
+from mpnc_jax.linalg.options import DEFAULT_OPTIONS
 from mpnc_jax.linalg.solve import gj_solve
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
@@ -36,7 +37,7 @@ _B13 = (
 )
 
 
-def _pade13(A: jax.Array) -> jax.Array:
+def _pade13(A: jax.Array, unroll: bool = False) -> jax.Array:
     b = _B13
     eye = jnp.eye(A.shape[0], dtype=A.dtype)
     A2 = A @ A
@@ -45,7 +46,7 @@ def _pade13(A: jax.Array) -> jax.Array:
     U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2)
              + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
     V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
-    return gj_solve(V - U, V + U)
+    return gj_solve(V - U, V + U, unroll=unroll)
 
 
 def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
@@ -55,10 +56,10 @@ def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
     return jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
 
 
-def _expm_primal(A: jax.Array, max_squarings: int) -> jax.Array:
+def _expm_primal(A: jax.Array, max_squarings: int, unroll: bool = False) -> jax.Array:
     """Exactly ``s`` squarings in a ``while_loop`` (no work for the unused ones)."""
     s = _scaling(A, max_squarings)
-    R = _pade13(A / (2.0 ** s).astype(A.dtype))
+    R = _pade13(A / (2.0 ** s).astype(A.dtype), unroll)
     _, R = lax.while_loop(lambda c: c[0] < jnp.minimum(s, max_squarings),
                           lambda c: (c[0] + 1, c[1] @ c[1]), (jnp.zeros((), jnp.int32), R))
     return jnp.where(s <= max_squarings, R, jnp.nan)
@@ -69,7 +70,14 @@ def _expm_chunked(max_squarings: int):
     """:func:`_expm_primal` at a fixed cap with the chunked CPU vmap rule (``batching.py``):
     under ``vmap`` its Pade solve is traced unrolled (measured for the helicopter's
     16 x 16 exponentials in a batch of 64: 19.7 -> 10.3 us each; RESULTS.md, session 3)."""
-    return cpu_chunked(functools.partial(_expm_primal, max_squarings=max_squarings))
+    opts = DEFAULT_OPTIONS
+
+    def batched(A):
+        unroll = opts.unroll_for(A.shape[-1], batched=True)
+        return jax.vmap(functools.partial(_expm_primal, max_squarings=max_squarings, unroll=unroll))(A)
+
+    return cpu_chunked(functools.partial(_expm_primal, max_squarings=max_squarings),
+                       chunk=opts.cpu_chunk, batched_fun=batched)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))

@@ -1,55 +1,88 @@
 """Algebraic Riccati equations in pure JAX: SDA (DARE), SDA-C (CARE), certificates.
 
-Equations (``'`` is transpose; all matrices real):
+Equations (``'`` is transpose; all matrices real), exactly as scipy's
+``solve_discrete_are(a, b, q, r, e, s)`` / ``solve_continuous_are(a, b, q, r, e, s)``:
 
-* DARE: ``A'PA - P - A'PB (R + B'PB)^-1 B'PA + Q = 0``,
-  gain ``K = (R + B'PB)^-1 B'PA``, closed loop ``A - BK`` Schur stable.
-* CARE: ``A'P + PA - PBR^-1B'P + Q = 0``, gain ``K = R^-1 B'P``, closed loop
-  ``A - BK`` Hurwitz.
+* DARE: ``A'XA - E'XE - (A'XB + S)(R + B'XB)^-1 (B'XA + S') + Q = 0``,
+  gain ``K = (R + B'XB)^-1 (B'XA + S')``, closed-loop pencil ``(A - BK, E)``
+  Schur stable (all generalized eigenvalues inside the unit circle).
+* CARE: ``A'XE + E'XA - (E'XB + S) R^-1 (B'XE + S') + Q = 0``,
+  gain ``K = R^-1 (B'XE + S')``, closed-loop pencil ``(A - BK, E)`` Hurwitz.
 
-Gains follow python-control's convention ``u = -K x`` (ARCHITECTURE.md).
+``E`` (n, n, nonsingular; default identity) is the descriptor matrix of
+``E x[k+1] = A x[k] + B u[k]`` (``E x' = A x + B u``); ``S`` (n, m; default 0)
+is the cross weight of the stage cost ``x'Qx + 2 x'S u + u'Ru`` (python-control
+calls it ``N``). Gains follow python-control's convention ``u = -K x``
+(ARCHITECTURE.md).
 
 Algorithms (numerics in ``shared/reference/riccati.md``):
 
+* A nonsingular ``E`` is reduced away (``A <- E^-1 A``, ``B <- E^-1 B``; the
+  reduced solution is ``Y = E'XE``), the cross term too (``A <- A - B R^-1 S'``,
+  ``Q <- Q - S R^-1 S'``), in differentiable ``gj_solve`` steps.
 * DARE by the structure-preserving doubling algorithm (SDA; Chu, Fan, Lin,
   Wang 2004) in a ``lax.while_loop``: quadratic convergence, 7-20 iterations on
-  realistic systems; relative tolerance 1e-14, at most 60 iterations.
-* CARE by SDA-C (Chu, Fan, Lin 2005): a Cayley transform with shift
-  ``gamma = ||H||_F / sqrt(2n)`` maps the CARE to a DARE-form doubling.
+  realistic systems. CARE by SDA-C (Chu, Fan, Lin 2005): a Cayley transform with
+  shift ``gamma = ||H||_F / sqrt(2n)`` maps the CARE to a DARE-form doubling.
+  Then ``options.newton_steps`` Newton refinement steps.
+* Fallback where the doubling breaks down (does not converge or is not finite:
+  an indefinite ``Q - S R^-1 S'``, as in python-control's ``test_dare_g2`` or
+  CAREX #11; a singular ``R`` in the DARE, DAREX #3 and #4): Newton-Hewer /
+  Newton-Kleinman iterations on the original equation, started from the gain of
+  a regularized problem (``R + cI``, ``Q + cI``, solved by doubling), which
+  stabilizes the pair whenever it is stabilizable. Under ``vmap`` the fallback
+  runs only for chunks that contain such an item (``lax.cond`` on the chunk).
+  The CARE needs a nonsingular (positive definite) ``R`` (as scipy's CARE).
 * Linear solves are ``gj_solve`` (pure ``jnp``), never LAPACK LU: vmapped
   programs with two batched ``getrf`` calls deadlock on a 2-thread CPU.
-* Gradients by implicit differentiation (``jax.custom_vjp``). The backward pass
-  solves one adjoint equation in the closed-loop matrix ``Ac = A - BK``:
-  DARE: ``Y = Ac Y Ac' + G`` (Stein), ``Abar = 2 P Ac Y``, ``Bbar = -2 P Ac Y K'``;
-  CARE: ``Ac Y + Y Ac' + G = 0`` (Lyapunov), ``Abar = 2 P Y``,
-  ``Bbar = -2 P Y K'``; both ``Qbar = Y``, ``Rbar = K Y K'``, with
-  ``G = (Pbar + Pbar')/2``. The loop itself is never differentiated.
-  Being a ``custom_vjp``, the solvers support reverse mode (``grad``, ``vjp``,
-  ``jacrev``) only: ``jvp``/``jacfwd``/``hessian`` through them raise a
-  ``TypeError`` (a ``custom_jvp`` variant is not implemented yet).
+* Derivatives by implicit differentiation as a ``jax.custom_jvp``: the tangent
+  ``dX`` of the reduced equation solves one Stein (DARE) or Lyapunov (CARE)
+  equation in the closed loop ``Ac = A - BK``,
+  DARE: ``dX = Ac' dX Ac + C``; CARE: ``Ac' dX + dX Ac + C = 0``, with
+  ``C = F + F' + dQ + K' dR K - dS K - K' dS'`` and ``F = Ac' X (dA - dB K)``
+  (DARE) or ``F = X (dA - dB K)`` (CARE). The linear solve is a
+  ``lax.custom_linear_solve`` whose transpose solve is the adjoint equation in
+  ``Ac``, so ``jvp``, ``jacfwd``, ``grad``, ``jacrev``, ``hessian`` and ``vmap``
+  of each work; the loops themselves are never differentiated. Derivatives in
+  ``E`` come from autodiff of the reduction. ``Q``, ``R`` enter through their
+  symmetric parts (a non-symmetric tangent is symmetrized).
 
 Certificate (every solve carries one; ``ok`` is a boolean array):
 
-    ok = converged (increment < tol within maxit)
-         & residual < residual_tol        (normwise relative, see below)
-         & spectral_radius < 1 - sqrt(eps)
+    ok = converged (increment < tol within maxiter, or the fallback Newton converged)
+         & residual < residual_tol        (normwise relative, default sqrt(eps))
+         & spectral_radius < 1 - margin   (default margin sqrt(eps))
 
-``spectral_radius`` is ``rho(A - BK)`` for the DARE and ``rho`` of the Cayley
-image ``(Ac - gI)^-1 (Ac + gI)`` for the CARE (``< 1`` iff ``Re eig(Ac) < 0``),
-estimated eig-free by 40 normalized repeated squarings. The margin ``sqrt(eps)``
-flags numerically marginal closed loops (e.g. an uncontrollable mode on the unit
-circle) that would otherwise pass on round-off. ``residual`` is the Frobenius
-norm of the Riccati residual divided by the sum of the norms of its terms (a
-backward-error measure, independent of the scaling of P). Where ``ok`` is False,
-``P`` and ``K`` are NaN: SDA (and scipy) can return a plausible non-stabilizing
-"solution" in degenerate cases, and these functions never do.
+``spectral_radius`` is ``rho(E^-1 (A - BK))`` for the DARE (scale-free: the unit
+circle), estimated eig-free by ``options.rho_squarings`` normalized repeated
+squarings. For the CARE it is rho of the Cayley image ``(Ac - gI)^-1 (Ac + gI)``
+(``< 1`` iff ``Re eig(Ac) < 0``) with the *balanced* shift
+``g = sqrt(||Ac||_F / ||Ac^-1||_F)``, the geometric mean of the largest and
+smallest eigenvalue magnitudes: the image does not change when the problem is
+rescaled (``Ac -> c Ac``), and an eigenvalue ``lambda`` with relative margin
+``|Re lambda| / |lambda|`` keeps an image margin of about that relative margin
+times ``sqrt(1 / cond(Ac))`` at worst (e.g. CAREX #20, n = 421, eigenvalues from
+0.016 to ~1e12 in magnitude: certified, where the RMS shift of earlier versions
+squeezed the margin to 1e-12). The margin flags numerically marginal closed
+loops (an uncontrollable mode on the unit circle / the imaginary axis) that would
+otherwise pass on round-off. ``residual`` is the Frobenius norm of the (reduced)
+Riccati residual divided by the sum of the norms of its terms (a backward-error
+measure, independent of the scaling of X). Where ``ok`` is False, ``P`` and
+``K`` are NaN: SDA (and scipy) can return a plausible non-stabilizing "solution"
+in degenerate cases, and these functions never do; gradients there are zero
+where the NaN output is selected away (double-``where``), never NaN.
+
+Settings are a value, :class:`~mpnc_jax.linalg.RiccatiOptions` (``options=``).
 
 Called eagerly with concrete arrays, malformed input raises ``ValueError``
-(shapes, square, symmetric Q and R, R positive definite, finite entries);
-under ``jit``/``vmap`` the checks are skipped (values are not known).
+(shapes, square, symmetric Q and R, R positive definite for the CARE and
+positive semidefinite for the DARE, E nonsingular, finite entries); scalar and
+single-entry Q/R are promoted to (1, 1) as scipy does. Under ``jit``/``vmap``
+the checks are skipped (values are not known).
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -58,36 +91,42 @@ import numpy as np
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
-from mpnc_jax.linalg.lyapunov import solve_lyapunov, solve_stein
+from mpnc_jax.linalg.lyapunov import (
+    _lyap_item,
+    _smith_nan,
+    balanced_gamma,
+    lyapunov_linear,
+    stein_linear,
+)
+from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.solve import gj_solve
 
 __all__ = [
+    "RiccatiError",
+    "RiccatiOptions",
     "RiccatiSolution",
     "solve_dare",
     "solve_care",
     "solve_dare_certified",
     "solve_care_certified",
     "spectral_radius",
-    "MAXITER",
 ]
 
-#: Default maximum number of doubling iterations.
-MAXITER = 60
-#: Newton refinement steps after the doubling (one step takes the residual of
-#: ill-conditioned problems from ~1e-10 to round-off, riccati.md 3.1).
-NEWTON_STEPS = 1
-_RHO_SQUARINGS = 40
+
+class RiccatiError(np.linalg.LinAlgError):
+    """No certified stabilizing solution (raised by eager ``dlqr``/``lqr``; a ``ValueError``)."""
 
 
 class RiccatiSolution(NamedTuple):
     """Result of a certified Riccati solve (all fields are arrays; vmap adds a batch axis).
 
     Attributes:
-      P: (n, n) stabilizing solution; NaN where ``ok`` is False.
+      P: (n, n) stabilizing solution X; NaN where ``ok`` is False.
       K: (m, n) optimal gain, ``u = -K x``; NaN where ``ok`` is False.
       residual: () normwise relative residual of the returned (unmasked) iterate.
-      spectral_radius: () ``rho(A - BK)`` (DARE) or ``rho`` of its Cayley image (CARE).
-      iterations: () int, doubling iterations taken.
+      spectral_radius: () ``rho(E^-1(A - BK))`` (DARE) or ``rho`` of its balanced
+        Cayley image (CARE); 0 where ``options.check_stability`` is False.
+      iterations: () int, doubling iterations taken (plus fallback Newton iterations).
       ok: () bool certificate.
     """
 
@@ -110,15 +149,19 @@ def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
 
 
-def _default_tol(dtype) -> float:
-    return max(1e-14, 50.0 * _eps(dtype))
+def _tol(opts: RiccatiOptions, dtype) -> float:
+    return float(opts.tol) if opts.tol is not None else max(1e-14, 50.0 * _eps(dtype))
 
 
-def _residual_tol(dtype) -> float:
-    return float(np.sqrt(_eps(dtype)))
+def _residual_tol(opts: RiccatiOptions, dtype) -> float:
+    return float(opts.residual_tol) if opts.residual_tol is not None else float(np.sqrt(_eps(dtype)))
 
 
-def spectral_radius(M: jax.Array, *, squarings: int = _RHO_SQUARINGS) -> jax.Array:
+def _margin(opts: RiccatiOptions, dtype) -> float:
+    return float(opts.stability_margin) if opts.stability_margin is not None else float(np.sqrt(_eps(dtype)))
+
+
+def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squarings) -> jax.Array:
     """Eig-free estimate of the spectral radius ``rho(M)`` of an (n, n) matrix.
 
     Repeated normalized squaring: ``M <- (M / ||M||)^2`` while accumulating
@@ -142,18 +185,22 @@ def spectral_radius(M: jax.Array, *, squarings: int = _RHO_SQUARINGS) -> jax.Arr
 
 
 def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+    return not any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
 
 
-def _prepare(name: str, A, B, Q, R) -> tuple[jax.Array, ...]:
+def _prepare(name: str, A, B, Q, R, E, S, discrete: bool):
     """Convert to one float dtype; eager validation with clear ValueErrors."""
-    arrs = [jnp.asarray(x) for x in (A, B, Q, R)]
-    for label, x in zip("ABQR", arrs):
-        if x.ndim != 2:
+    A_, B_ = jnp.asarray(A), jnp.asarray(B)
+    # scipy promotes q and r with atleast_2d: a scalar weight is a (1, 1) matrix.
+    Q_, R_ = jnp.atleast_2d(jnp.asarray(Q)), jnp.atleast_2d(jnp.asarray(R))
+    E_ = None if E is None else jnp.asarray(E)
+    S_ = None if S is None else jnp.asarray(S)
+    named = [("A", A_), ("B", B_), ("Q", Q_), ("R", R_), ("E", E_), ("S", S_)]
+    for label, x in named:
+        if x is not None and x.ndim != 2:
             raise ValueError(
                 f"{name}: {label} must be a 2-D matrix, got shape {x.shape} "
                 "(use jax.vmap for batches)")
-    A_, B_, Q_, R_ = arrs
     n, m = B_.shape
     if A_.shape != (n, n):
         raise ValueError(f"{name}: A must be square ({n}, {n}) to match B {B_.shape}, got {A_.shape}")
@@ -161,33 +208,52 @@ def _prepare(name: str, A, B, Q, R) -> tuple[jax.Array, ...]:
         raise ValueError(f"{name}: Q must be ({n}, {n}), got {Q_.shape}")
     if R_.shape != (m, m):
         raise ValueError(f"{name}: R must be ({m}, {m}), got {R_.shape}")
-    dtype = jnp.result_type(*arrs)
+    if E_ is not None and E_.shape != (n, n):
+        raise ValueError(f"{name}: E must be ({n}, {n}), got {E_.shape}")
+    if S_ is not None and S_.shape != (n, m):
+        raise ValueError(f"{name}: S must be ({n}, {m}) like B, got {S_.shape}")
+    present = [x for _, x in named if x is not None]
+    dtype = jnp.result_type(*present)
     if jnp.issubdtype(dtype, jnp.complexfloating):
         raise ValueError(f"{name}: complex matrices are not supported")
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
-    arrs = [x.astype(dtype) for x in arrs]
-    if _is_concrete(*arrs):
-        npa = [np.asarray(x, dtype=np.float64) for x in arrs]
-        for label, x in zip("ABQR", npa):
+    cast = [None if x is None else x.astype(dtype) for _, x in named]
+    if _is_concrete(*cast):
+        npa = {label: np.asarray(x, dtype=np.float64) for (label, _), x in zip(named, cast) if x is not None}
+        for label, x in npa.items():
             if not np.all(np.isfinite(x)):
                 raise ValueError(f"{name}: {label} has non-finite entries")
-        for label, x in (("Q", npa[2]), ("R", npa[3])):
+        for label in ("Q", "R"):
+            x = npa[label]
             scale = max(np.max(np.abs(x)), np.finfo(np.float64).tiny)
             asym = np.max(np.abs(x - x.T))
             if asym > 100 * _eps(dtype) * scale:
                 raise ValueError(f"{name}: {label} must be symmetric (max |{label} - {label}'| = {asym:.3g})")
-        try:
-            np.linalg.cholesky(0.5 * (npa[3] + npa[3].T))
-        except np.linalg.LinAlgError:
-            raise ValueError(f"{name}: R must be positive definite") from None
-    return tuple(arrs)
+        Rs = 0.5 * (npa["R"] + npa["R"].T)
+        if discrete:
+            lmin = np.min(np.linalg.eigvalsh(Rs)) if m else 0.0
+            if lmin < -100 * _eps(dtype) * max(np.max(np.abs(Rs)), np.finfo(np.float64).tiny):
+                raise ValueError(
+                    f"{name}: R must be positive semidefinite (indefinite R is not supported; "
+                    f"min eigenvalue {lmin:.3g})")
+        else:
+            try:
+                np.linalg.cholesky(Rs)
+            except np.linalg.LinAlgError:
+                raise ValueError(
+                    f"{name}: R must be positive definite (the CARE needs R^-1; singular or "
+                    "indefinite R is not supported)") from None
+        if "E" in npa and np.linalg.cond(npa["E"]) * _eps(dtype) > 1e-2:
+            raise ValueError(f"{name}: E must be nonsingular (cond(E) = {np.linalg.cond(npa['E']):.3g}); "
+                             "singular descriptor systems are not supported")
+    return tuple(cast)
 
 
 # --------------------------------------------------------------------------- doubling
 
 
-def _sda(A0, G0, H0, tol, maxiter):
+def _sda(A0, G0, H0, tol, maxiter, unroll):
     """Structure-preserving doubling: returns (H_inf, iterations, converged).
 
     ``A <- A W^-1 A``, ``G <- G + A W^-1 G A'``, ``H <- H + A' H W^-1 A`` with
@@ -203,8 +269,8 @@ def _sda(A0, G0, H0, tol, maxiter):
     def body(c):
         k, Ak, Gk, Hk, _, _ = c
         W = eye + Gk @ Hk
-        S = gj_solve(W, jnp.concatenate([Ak, Gk], axis=1))
-        WA, WG = S[:, :n], S[:, n:]
+        Sol = gj_solve(W, jnp.concatenate([Ak, Gk], axis=1), unroll=unroll)
+        WA, WG = Sol[:, :n], Sol[:, n:]
         D = _sym(Ak.T @ Hk @ WA)
         Hn = Hk + D
         Gn = _sym(Gk + Ak @ WG @ Ak.T)
@@ -218,29 +284,37 @@ def _sda(A0, G0, H0, tol, maxiter):
     return H, k, converged
 
 
-def _dare_gain(A, B, R, X):
-    """K = (R + B'XB)^-1 B'XA, (m, n)."""
-    XB = X @ B
-    return gj_solve(_sym(R + B.T @ XB), XB.T @ A)
+def _gain(A, B, R, S, X, discrete, unroll=False):
+    """DARE ``K = (R + B'XB)^-1 (B'XA + S')``; CARE ``K = R^-1 (B'X + S')``; (m, n)."""
+    if discrete:
+        XB = X @ B
+        rhs = XB.T @ A
+        M = _sym(R + B.T @ XB)
+    else:
+        rhs = B.T @ X
+        M = R
+    if S is not None:
+        rhs = rhs + S.T
+    return gj_solve(M, rhs, unroll=unroll)
 
 
-def _care_gain(B, R, X):
-    """K = R^-1 B'X, (m, n)."""
-    return gj_solve(R, B.T @ X)
+def _weight(Q, R, S, K):
+    """Stage weight of the gain K: ``Q + K'RK - SK - K'S'``."""
+    W = Q + K.T @ R @ K
+    if S is not None:
+        SK = S @ K
+        W = W - SK - SK.T
+    return _sym(W)
 
 
-def _dare_iterate(A, B, Q, R, tol, maxiter):
-    G = B @ gj_solve(R, B.T)
-    X, k, converged = _sda(A, _sym(G), _sym(Q), tol, maxiter)
-    for _ in range(NEWTON_STEPS):
-        # Newton-Hewer in residual-correction form: with K = K(X), Ac = A - BK,
-        # the DARE residual is Ac'XAc + K'RK + Q - X and the update solves
-        # dX = Ac' dX Ac + residual.
-        K = _dare_gain(A, B, R, X)
-        Ac = A - B @ K
-        res = _sym(Ac.T @ X @ Ac + K.T @ R @ K + Q - X)
-        X = _sym(X + solve_stein(Ac.T, res))
-    return X, k, converged
+def _reduce_cross(A, B, Q, R, S, unroll):
+    """``(A - B R^-1 S', B R^-1 B', Q - S R^-1 S')``."""
+    n = A.shape[0]
+    if S is None:
+        return A, _sym(B @ gj_solve(R, B.T, unroll=unroll)), _sym(Q)
+    Z = gj_solve(R, jnp.concatenate([B.T, S.T], axis=1), unroll=unroll)
+    RiB, RiS = Z[:, :n], Z[:, n:]
+    return A - B @ RiS, _sym(B @ RiB), _sym(Q - S @ RiS)
 
 
 def _care_gamma(A, G, Q):
@@ -251,12 +325,10 @@ def _care_gamma(A, G, Q):
     return jnp.where(g > 0, g, jnp.ones_like(g))
 
 
-def _care_iterate(A, B, Q, R, tol, maxiter):
+def _sdac(A, G, Q, tol, maxiter, unroll):
     """SDA-C: Cayley transform of the Hamiltonian, then doubling."""
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
-    G = _sym(B @ gj_solve(R, B.T))
-    Q = _sym(Q)
     g = _care_gamma(A, G, Q)
     Ag_inv = gj_solve(A - g * eye, eye, unroll=False)          # (A - gI)^-1
     W = (A - g * eye).T + Q @ Ag_inv @ G         # W = Ag' + Q Ag^-1 G, and V = Ag + G Ag^-T Q = W'
@@ -264,193 +336,291 @@ def _care_iterate(A, B, Q, R, tol, maxiter):
     A0 = eye + 2.0 * g * W_inv.T                 # I + 2g V^-1
     G0 = 2.0 * g * (Ag_inv @ G @ W_inv)          # 2g Ag^-1 G W^-1
     H0 = 2.0 * g * (W_inv @ Q @ Ag_inv)          # 2g W^-1 Q Ag^-1
-    X, k, converged = _sda(A0, _sym(G0), _sym(H0), tol, maxiter)
-    for _ in range(NEWTON_STEPS):
-        # Newton-Kleinman, residual-correction form: Ac' dX + dX Ac + res = 0.
-        K = _care_gain(B, R, X)
-        Ac = A - B @ K
-        XA = X @ A
-        res = _sym(XA.T + XA - X @ B @ K + Q)
-        X = _sym(X + solve_lyapunov(Ac.T, res))
-    return X, k, converged
+    return _sda(A0, _sym(G0), _sym(H0), tol, maxiter, unroll)
 
 
-# --------------------------------------------------------------------------- implicit VJP
+def _primary(args, opts, discrete, unroll):
+    A, B, Q, R = args[:4]
+    S = args[4] if len(args) > 4 else None
+    Ah, G, Qh = _reduce_cross(A, B, Q, R, S, unroll)
+    tol = _tol(opts, A.dtype)
+    if discrete:
+        return _sda(Ah, G, Qh, tol, opts.maxiter, unroll)
+    return _sdac(Ah, G, Qh, tol, opts.maxiter, unroll)
 
 
-def _dare_bwd_core(A, B, R, X, Xbar):
-    K = _dare_gain(A, B, R, X)
+def _policy_value(A, B, Q, R, S, K, opts, discrete, unroll):
+    """Cost matrix X of the gain K: ``X = Ac'XAc + W`` or ``Ac'X + XAc + W = 0``."""
     Ac = A - B @ K
-    Y = solve_stein(Ac, _sym(Xbar))
-    XAcY = X @ Ac @ Y
-    cts = (2.0 * XAcY, -2.0 * XAcY @ K.T, Y, K @ Y @ K.T)
-    return _gate(cts, X, Y)
+    W = _weight(Q, R, S, K)
+    if discrete:
+        return _sym(_smith_nan(Ac.T, W, opts.smith_maxiter))
+    return _sym(_lyap_item(Ac.T, W, balanced_gamma(Ac.T, unroll), opts.smith_maxiter, unroll))
 
 
-def _care_bwd_core(A, B, R, X, Xbar):
-    K = _care_gain(B, R, X)
-    Ac = A - B @ K
-    Y = solve_lyapunov(Ac, _sym(Xbar))
-    XY = X @ Y
-    cts = (2.0 * XY, -2.0 * XY @ K.T, Y, K @ Y @ K.T)
-    return _gate(cts, X, Y)
+def _fallback(args, opts, discrete, unroll):
+    """Newton on the original equation from the gain of a regularized problem.
 
-
-def _gate(cts, X, Y):
-    """Zero the cotangents of a failed solve (NaN/unstable X; its output is masked
-    by the caller, so the incoming cotangent is zero and must stay so)."""
-    valid = jnp.all(jnp.isfinite(X)) & jnp.all(jnp.isfinite(Y))
-    return tuple(jnp.where(valid, c, jnp.zeros_like(c)) for c in cts)
-
-
-def _make_core(nodiff, bwd_core):
-    """custom_vjp wrapper: primal (A, B, Q, R) -> (X, iterations, converged, residual, rho).
-
-    Only X is differentiated (implicit VJP); iterations/converged/residual/rho are
-    certificate values whose cotangents are ignored (zero gradient, as documented).
+    ``R + cR I`` and ``Q + cQ I`` are positive definite, so their doubling converges and
+    its gain stabilizes (A, B) whenever the pair is stabilizable; Newton-Hewer
+    (Newton-Kleinman) iterates from any stabilizing gain to the stabilizing solution
+    when one exists, also for indefinite Q and (DARE) singular R.
     """
+    A, B, Q, R = args[:4]
+    S = args[4] if len(args) > 4 else None
+    n, m = B.shape
+    dtype = A.dtype
+    tiny = jnp.finfo(dtype).tiny
+    nq, nr, nb = jnp.linalg.norm(Q), jnp.linalg.norm(R), jnp.linalg.norm(B)
+    cR = nr + (nq + nr + 1.0) / jnp.maximum(nb * nb, tiny) * 1e-3 + tiny
+    cQ = 1.01 * nq + 1e-3 * cR * nb * nb + tiny
+    Rp = R + cR * jnp.eye(m, dtype=dtype)
+    Qp = Q + cQ * jnp.eye(n, dtype=dtype)
+    X0, k0, _ = _primary((A, B, Qp, Rp), opts, discrete, unroll)
+    K0 = _gain(A, B, Rp, None, X0, discrete, unroll)
+    tol = _tol(opts, dtype)
 
-    @jax.custom_vjp
-    def core(A, B, Q, R):
-        return nodiff(A, B, Q, R)
+    def cond(c):
+        j, _, _, inc, nrm = c
+        return (j < opts.fallback_newton) & (inc > tol * nrm) & jnp.isfinite(inc)
 
-    def fwd(A, B, Q, R):
-        out = nodiff(A, B, Q, R)
-        return out, (A, B, R, out[0])
+    def body(c):
+        j, K, Xp, _, _ = c
+        X = _policy_value(A, B, Q, R, S, K, opts, discrete, unroll)
+        Kn = _gain(A, B, R, S, X, discrete, unroll)
+        return j + 1, Kn, X, jnp.linalg.norm(X - Xp), jnp.linalg.norm(X)
 
-    def bwd(res, cts):
-        A, B, R, X = res
-        return bwd_core(A, B, R, X, cts[0])
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    init = (jnp.asarray(0, jnp.int32), K0, X0, big, jnp.linalg.norm(X0))
+    j, _, X, inc, nrm = lax.while_loop(cond, body, init)
+    converged = (inc <= tol * nrm) & jnp.all(jnp.isfinite(X))
+    return X, k0 + j, converged
 
-    core.defvjp(fwd, bwd)
+
+def _residual(args, X, discrete, unroll):
+    A, B, Q, R = args[:4]
+    S = args[4] if len(args) > 4 else None
+    K = _gain(A, B, R, S, X, discrete, unroll)
+    XA = X @ A
+    if discrete:
+        T1 = A.T @ XA
+        L = XA.T @ B                       # A'XB (+ S)
+        if S is not None:
+            L = L + S
+        T2 = L @ K                         # (A'XB + S)(R + B'XB)^-1 (B'XA + S')
+        res = T1 - X - T2 + Q
+        scale = jnp.linalg.norm(T1) + jnp.linalg.norm(X) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
+    else:
+        L = X @ B
+        if S is not None:
+            L = L + S
+        T2 = L @ K                         # (XB + S) R^-1 (B'X + S')
+        res = XA.T + XA - T2 + Q
+        scale = 2.0 * jnp.linalg.norm(XA) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
+    return jnp.linalg.norm(res) / jnp.maximum(scale, jnp.finfo(X.dtype).tiny), K
+
+
+def _finish(args, X, iters, converged, opts, discrete, unroll):
+    """Newton refinement steps, then the certificate values (residual, rho)."""
+    A, B, Q, R = args[:4]
+    S = args[4] if len(args) > 4 else None
+    n = A.shape[0]
+    eye = jnp.eye(n, dtype=A.dtype)
+    for _ in range(opts.newton_steps):
+        # Residual-correction form: with K = K(X), Ac = A - BK, the residual is
+        # Ac'XAc + W(K) - X (DARE) / Ac'X + XAc + W(K) (CARE); the update solves
+        # dX = Ac' dX Ac + res / Ac' dX + dX Ac + res = 0.
+        K = _gain(A, B, R, S, X, discrete, unroll)
+        Ac = A - B @ K
+        if discrete:
+            res = _sym(Ac.T @ X @ Ac + _weight(Q, R, S, K) - X)
+            dX = _smith_nan(Ac.T, res, opts.smith_maxiter)
+        else:
+            XAc = X @ Ac
+            res = _sym(XAc.T + XAc + _weight(Q, R, S, K))
+            dX = _lyap_item(Ac.T, res, balanced_gamma(Ac.T), opts.smith_maxiter, False)
+        # A correction that did not converge (closed loop of X not stable enough for the
+        # Smith cap) is skipped: the certificate then judges the doubling's X as it is.
+        X = jnp.where(jnp.all(jnp.isfinite(dX)), _sym(X + dX), X)
+    residual, K0 = _residual(args, X, discrete, unroll)
+    Ac = A - B @ K0
+    if not opts.check_stability:
+        rho = jnp.zeros((), A.dtype)
+    elif discrete:
+        rho = spectral_radius(Ac, squarings=opts.rho_squarings)
+    else:
+        g = balanced_gamma(Ac, False)
+        rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye, unroll=False),
+                              squarings=opts.rho_squarings)
+    return X, iters, converged, residual, rho
+
+
+def _need_fallback(X, converged):
+    return ~(converged & jnp.all(jnp.isfinite(X)))
+
+
+def _nodiff_single(*args, opts, discrete):
+    unroll = opts.unroll_for(args[0].shape[0], batched=False)
+    X, k, c = _primary(args, opts, discrete, unroll)
+    if opts.fallback_newton > 0:
+        X, k, c = lax.cond(_need_fallback(X, c),
+                           lambda: _fallback(args, opts, discrete, unroll),
+                           lambda: (X, k, c))
+    return _finish(args, X, k, c, opts, discrete, unroll)
+
+
+def _nodiff_batched(*args, opts, discrete):
+    """The same per item, for a batch (leading axis): the fallback runs only if some item needs it."""
+    unroll = opts.unroll_for(args[0].shape[-1], batched=True)
+    X, k, c = jax.vmap(lambda *a: _primary(a, opts, discrete, unroll))(*args)
+    if opts.fallback_newton > 0:
+        need = jax.vmap(_need_fallback)(X, c)
+
+        def run():
+            Xf, kf, cf = jax.vmap(lambda *a: _fallback(a, opts, discrete, unroll))(*args)
+            sel = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            return sel(Xf, X), sel(kf, k), sel(cf, c)
+
+        X, k, c = lax.cond(jnp.any(need), run, lambda: (X, k, c))
+    return jax.vmap(lambda a, X, k, c: _finish(a, X, k, c, opts, discrete, unroll))(args, X, k, c)
+
+
+@functools.lru_cache(maxsize=None)
+def _make_core(opts: RiccatiOptions, discrete: bool):
+    """custom_jvp core: (A, B, Q, R[, S]) -> (X, iterations, converged, residual, rho).
+
+    Only X has a tangent (implicit differentiation); iterations/converged have
+    float0 tangents, residual/rho zero tangents (certificate values, not
+    differentiated, as documented).
+    """
+    nodiff = cpu_chunked(functools.partial(_nodiff_single, opts=opts, discrete=discrete),
+                         chunk=opts.cpu_chunk,
+                         batched_fun=functools.partial(_nodiff_batched, opts=opts, discrete=discrete))
+
+    @jax.custom_jvp
+    def core(*args):
+        return nodiff(*args)
+
+    @core.defjvp
+    def core_jvp(primals, tangents):
+        out = core(*primals)       # calling core itself: higher-order derivatives use this rule again
+        X, iters, converged, residual, rho = out
+        A, B, Q, R = primals[:4]
+        dA, dB, dQ, dR = tangents[:4]
+        S = primals[4] if len(primals) > 4 else None
+        dS = tangents[4] if len(tangents) > 4 else None
+        valid = jnp.all(jnp.isfinite(X))
+        Xs = jnp.where(valid, X, jnp.zeros_like(X))     # finite coefficients where the solve failed
+        K = _gain(A, B, R, S, Xs, discrete)
+        K = jnp.where(jnp.all(jnp.isfinite(K)), K, jnp.zeros_like(K))
+        Ac = A - B @ K
+        dAc = dA - dB @ K
+        F = (Ac.T @ Xs @ dAc) if discrete else (Xs @ dAc)
+        C = F + F.T + _sym(dQ) + K.T @ _sym(dR) @ K
+        if dS is not None:
+            dSK = dS @ K
+            C = C - dSK - dSK.T
+        C = _sym(C)
+        dX = stein_linear(Ac.T, C, opts) if discrete else lyapunov_linear(Ac.T, C, opts)
+        dX = jnp.where(valid, dX, jnp.zeros_like(dX))
+        f0 = lambda x: np.zeros(np.shape(x), dtype=jax.dtypes.float0)  # noqa: E731
+        return out, (dX, f0(iters), f0(converged), jnp.zeros_like(residual), jnp.zeros_like(rho))
+
     return core
 
 
 # --------------------------------------------------------------------------- certified solves
 
 
-def _dare_residual(A, B, Q, R, X):
-    XA = X @ A
-    K = _dare_gain(A, B, R, X)
-    T1 = A.T @ XA
-    T2 = XA.T @ B @ K                      # A'XB S^-1 B'XA
-    res = T1 - X - T2 + Q
-    scale = jnp.linalg.norm(T1) + jnp.linalg.norm(X) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
-    return jnp.linalg.norm(res) / jnp.maximum(scale, jnp.finfo(X.dtype).tiny), K
-
-
-def _care_residual(A, B, Q, R, X):
-    K = _care_gain(B, R, X)
-    XA = X @ A
-    T2 = X @ B @ K                         # X B R^-1 B' X
-    res = XA.T + XA - T2 + Q
-    scale = 2.0 * jnp.linalg.norm(XA) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
-    return jnp.linalg.norm(res) / jnp.maximum(scale, jnp.finfo(X.dtype).tiny), K
-
-
-def _certify(X, iters, converged, residual, rho, gain_fn):
-    dtype = X.dtype
-    ok = (converged & (residual < _residual_tol(dtype))
-          & (rho < 1.0 - np.sqrt(_eps(dtype))) & jnp.all(jnp.isfinite(X)))
-    # Double-where: downstream arithmetic sees a finite X (zero) where not ok,
+@functools.partial(jax.jit, static_argnames=("options", "discrete"))
+def _solve(A, B, Q, R, E, S, options: RiccatiOptions, discrete: bool) -> RiccatiSolution:
+    n = A.shape[0]
+    if E is not None:
+        Z = gj_solve(E, jnp.concatenate([A, B], axis=1))
+        A, B = Z[:, :n], Z[:, n:]
+    args = (A, B, Q, R) if S is None else (A, B, Q, R, S)
+    Y, iters, converged, residual, rho = _make_core(options, discrete)(*args)
+    residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
+    dtype = Y.dtype
+    ok = converged & (residual < _residual_tol(options, dtype)) & jnp.all(jnp.isfinite(Y))
+    if options.check_stability:
+        ok = ok & (rho < 1.0 - _margin(options, dtype))
+    # Double-where: downstream arithmetic sees a finite Y (zero) where not ok,
     # so masked outputs carry clean (zero) gradients.
-    X_safe = jnp.where(ok, X, jnp.zeros_like(X))
-    K_safe = gain_fn(X_safe)
-    P = jnp.where(ok, _sym(X_safe), jnp.nan)
-    K = jnp.where(ok, K_safe, jnp.nan)
+    Ys = jnp.where(ok, Y, jnp.zeros_like(Y))
+    Ks = _gain(A, B, R, S, Ys, discrete)
+    X = Ys
+    if E is not None:                      # X = E^-T Y E^-1
+        W = gj_solve(E.T, Ys)
+        X = gj_solve(E.T, W.T)
+    P = jnp.where(ok, _sym(X), jnp.nan)
+    K = jnp.where(ok, Ks, jnp.nan)
     return RiccatiSolution(P, K, residual, rho, iters, ok)
 
 
-@cpu_chunked
-def _dare_nodiff(A, B, Q, R):
-    """Doubling + Newton + certificate values (never differentiated; chunked under vmap)."""
-    X, iters, converged = _dare_iterate(A, B, Q, R, _default_tol(A.dtype), MAXITER)
-    residual, K0 = _dare_residual(A, B, Q, R, X)
-    rho = spectral_radius(A - B @ K0)
-    return X, iters, converged, residual, rho
-
-
-@cpu_chunked
-def _care_nodiff(A, B, Q, R):
-    """SDA-C + Newton + certificate values (never differentiated; chunked under vmap)."""
-    X, iters, converged = _care_iterate(A, B, Q, R, _default_tol(A.dtype), MAXITER)
-    residual, K0 = _care_residual(A, B, Q, R, X)
-    Ac = A - B @ K0
-    n = A.shape[0]
-    eye = jnp.eye(n, dtype=A.dtype)
-    g = jnp.linalg.norm(Ac) / jnp.sqrt(jnp.asarray(n, A.dtype))
-    g = jnp.where(g > 0, g, jnp.ones_like(g))
-    rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye, unroll=False))
-    return X, iters, converged, residual, rho
-
-
-_dare_core = _make_core(_dare_nodiff, _dare_bwd_core)
-_care_core = _make_core(_care_nodiff, _care_bwd_core)
-
-
-@jax.jit
-def _dare_impl(A, B, Q, R) -> RiccatiSolution:
-    X, iters, converged, residual, rho = _dare_core(A, B, Q, R)
-    residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
-    return _certify(X, iters, converged, residual, rho, lambda Xf: _dare_gain(A, B, R, Xf))
-
-
-@jax.jit
-def _care_impl(A, B, Q, R) -> RiccatiSolution:
-    X, iters, converged, residual, rho = _care_core(A, B, Q, R)
-    residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
-    return _certify(X, iters, converged, residual, rho, lambda Xf: _care_gain(B, R, Xf))
-
-
-def solve_dare_certified(A, B, Q, R) -> RiccatiSolution:
+def solve_dare_certified(A, B, Q, R, *, E=None, S=None,
+                         options: RiccatiOptions = DEFAULT_OPTIONS) -> RiccatiSolution:
     """Certified stabilizing solution of the DARE (see module docstring).
 
     Args:
-      A: (n, n) state matrix of ``x[k+1] = A x[k] + B u[k]``.
+      A: (n, n) state matrix of ``E x[k+1] = A x[k] + B u[k]``.
       B: (n, m) input matrix.
-      Q: (n, n) symmetric state weight (PSD, (A, Q^1/2) detectable).
-      R: (m, m) symmetric positive-definite control weight.
+      Q: (n, n) symmetric state weight (scalar accepted for n = 1); may be indefinite.
+      R: (m, m) symmetric positive-semidefinite control weight (scalar accepted for
+        m = 1); a singular R is solved where ``R + B'XB`` is nonsingular.
+      E: optional (n, n) nonsingular descriptor matrix (default identity).
+      S: optional (n, m) cross weight of ``x'Qx + 2x'Su + u'Ru`` (default 0).
+      options: static :class:`~mpnc_jax.linalg.RiccatiOptions`.
 
     Returns:
-      :class:`RiccatiSolution` with ``K = (R + B'PB)^-1 B'PA`` (``u = -K x``) and
-      ``spectral_radius = rho(A - BK)``. Differentiable in A, B, Q, R through
-      P and K (implicit VJP); vmappable; jittable.
+      :class:`RiccatiSolution` with P the X of
+      ``A'XA - E'XE - (A'XB + S)(R + B'XB)^-1 (B'XA + S') + Q = 0`` (scipy's
+      ``solve_discrete_are(A, B, Q, R, E, S)``), ``K = (R + B'XB)^-1 (B'XA + S')``
+      (``u = -K x``) and ``spectral_radius = rho(E^-1(A - BK))``. Differentiable
+      in every argument (forward and reverse mode, any order); vmappable; jittable.
     """
-    A, B, Q, R = _prepare("solve_dare", A, B, Q, R)
-    return _dare_impl(A, B, Q, R)
+    args = _prepare("solve_dare", A, B, Q, R, E, S, discrete=True)
+    return _solve(*args, options=options, discrete=True)
 
 
-def solve_care_certified(A, B, Q, R) -> RiccatiSolution:
+def solve_care_certified(A, B, Q, R, *, E=None, S=None,
+                         options: RiccatiOptions = DEFAULT_OPTIONS) -> RiccatiSolution:
     """Certified stabilizing solution of the CARE (see module docstring).
 
     Args:
-      A: (n, n) state matrix of ``x' = A x + B u`` (1/s).
+      A: (n, n) state matrix of ``E x' = A x + B u`` (1/s).
       B: (n, m) input matrix.
-      Q: (n, n) symmetric state weight.
-      R: (m, m) symmetric positive-definite control weight.
+      Q: (n, n) symmetric state weight (scalar accepted for n = 1); may be indefinite.
+      R: (m, m) symmetric positive-definite control weight (scalar accepted).
+      E: optional (n, n) nonsingular descriptor matrix (default identity).
+      S: optional (n, m) cross weight (default 0).
+      options: static :class:`~mpnc_jax.linalg.RiccatiOptions`.
 
     Returns:
-      :class:`RiccatiSolution` with ``K = R^-1 B'P`` (``u = -K x``) and
-      ``spectral_radius`` = rho of the Cayley image of ``A - BK`` (< 1 iff
-      Hurwitz). Differentiable (implicit VJP); vmappable; jittable.
+      :class:`RiccatiSolution` with P the X of
+      ``A'XE + E'XA - (E'XB + S) R^-1 (B'XE + S') + Q = 0`` (scipy's
+      ``solve_continuous_are(A, B, Q, R, E, S)``), ``K = R^-1 (B'XE + S')``
+      (``u = -K x``) and ``spectral_radius`` = rho of the balanced Cayley image of
+      ``E^-1(A - BK)`` (< 1 iff Hurwitz). Differentiable in every argument (any
+      order); vmappable; jittable.
     """
-    A, B, Q, R = _prepare("solve_care", A, B, Q, R)
-    return _care_impl(A, B, Q, R)
+    args = _prepare("solve_care", A, B, Q, R, E, S, discrete=False)
+    return _solve(*args, options=options, discrete=False)
 
 
-def solve_dare(A, B, Q, R) -> jax.Array:
-    """Stabilizing solution P (n, n) of the DARE; NaN where not certified.
+def solve_dare(A, B, Q, R, *, E=None, S=None, options: RiccatiOptions = DEFAULT_OPTIONS) -> jax.Array:
+    """Stabilizing solution X (n, n) of the DARE; NaN where not certified.
 
-    Same convention as ``scipy.linalg.solve_discrete_are(A, B, Q, R)``. See
-    :func:`solve_dare_certified` for the certificate and the gain.
+    Same convention as ``scipy.linalg.solve_discrete_are(A, B, Q, R, E, S)``. See
+    :func:`solve_dare_certified` for the arguments, the certificate and the gain.
     """
-    return solve_dare_certified(A, B, Q, R).P
+    return solve_dare_certified(A, B, Q, R, E=E, S=S, options=options).P
 
 
-def solve_care(A, B, Q, R) -> jax.Array:
-    """Stabilizing solution P (n, n) of the CARE; NaN where not certified.
+def solve_care(A, B, Q, R, *, E=None, S=None, options: RiccatiOptions = DEFAULT_OPTIONS) -> jax.Array:
+    """Stabilizing solution X (n, n) of the CARE; NaN where not certified.
 
-    Same convention as ``scipy.linalg.solve_continuous_are(A, B, Q, R)``. See
+    Same convention as ``scipy.linalg.solve_continuous_are(A, B, Q, R, E, S)``. See
     :func:`solve_care_certified`.
     """
-    return solve_care_certified(A, B, Q, R).P
+    return solve_care_certified(A, B, Q, R, E=E, S=S, options=options).P

@@ -10,48 +10,25 @@ choice is piecewise constant) and run on any backend.
 
 They are meant for the small systems of control work (n up to a few dozen).
 Cost is O(n^2 (n + k)). The elimination is either a ``lax.fori_loop`` over one
-step (compact: the default) or unrolled in Python (``n`` copies of the step).
-Measured on the 2-core development VM (``benchmarks/RESULTS.md``, "Compile
-time"): unrolling pays only in wide vmapped batches (1000 DAREs: 87 us per solve
-unrolled, 230 us looped), while in unbatched programs it costs compile time
-for little or no run time (the accurate MPNC update compiled in 18.3 s unrolled,
-11.9 s looped, run 0.257 s vs 0.254 s; one DARE 535 us vs 624 us). So the default
-is the loop, and :func:`unrolled` switches the default to unrolling (for
-``n <= UNROLL_MAX``) while a batched program is traced; the chunked vmap rule of
-:mod:`mpnc_jax.linalg.batching` does this for the Riccati and Stein loops.
+step (compact: the default) or unrolled in Python (``n`` copies of the step),
+chosen by the static ``unroll`` argument. Measured on the 2-core development VM
+(``benchmarks/RESULTS.md``, "Compile time"): unrolling pays only in wide vmapped
+batches (1000 DAREs: 87 us per solve unrolled, 230 us looped), while in unbatched
+programs it costs compile time for little or no run time. The Riccati and Stein
+solvers pass ``unroll`` from their :class:`~mpnc_jax.linalg.RiccatiOptions`
+(``unroll=None`` there: unrolled inside chunked vmapped batches only).
 """
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["gj_solve", "gj_inv", "unrolled", "UNROLL_MAX"]
+__all__ = ["gj_solve", "gj_inv", "UNROLL_MAX"]
 
-#: Largest dimension for which the elimination is unrolled in Python (inside :func:`unrolled`).
-UNROLL_MAX = 32
-
-_UNROLL_DEFAULT: contextvars.ContextVar[bool] = contextvars.ContextVar("gj_unroll_default", default=False)
-
-
-@contextlib.contextmanager
-def unrolled(flag: bool = True):
-    """Within this block, :func:`gj_solve` calls with ``unroll=None`` unroll (if ``n <= UNROLL_MAX``).
-
-    Read when a function is traced: wrap the tracing of a batched program (e.g.
-    inside a ``custom_vmap`` rule), not its execution. A ``jax.jit``-decorated
-    function called inside reuses its cached trace (the cache key does not see
-    this context), so put the solves to unroll in un-jitted code.
-    """
-    token = _UNROLL_DEFAULT.set(bool(flag))
-    try:
-        yield
-    finally:
-        _UNROLL_DEFAULT.reset(token)
+from mpnc_jax.linalg.options import UNROLL_MAX  # noqa: E402  (re-exported)
 
 
 def _gj_step(j, M: jax.Array) -> jax.Array:
@@ -77,15 +54,14 @@ def _gj_step(j, M: jax.Array) -> jax.Array:
     return M.at[j].set(pivot_row)
 
 
-def gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool | None = None) -> jax.Array:
+def gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool = False) -> jax.Array:
     """Solve ``A X = B`` by Gauss-Jordan elimination with partial pivoting.
 
     Args:
       A: (n, n) nonsingular matrix.
       B: (n, k) or (n,) right-hand side.
       unroll: static. True: unroll the n elimination steps (fastest in wide vmapped
-        batches, largest program); False: a ``lax.fori_loop`` (small program);
-        None: False, or True for ``n <= UNROLL_MAX`` inside :func:`unrolled`.
+        batches, largest program); False (default): a ``lax.fori_loop`` (small program).
 
     Returns:
       X with the shape of ``B``. A singular ``A`` gives inf/NaN entries (no
@@ -93,10 +69,7 @@ def gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool | None = None) -> jax.A
 
     Works under ``jit``, ``vmap`` and ``grad``; no LAPACK call.
     """
-    A = jnp.asarray(A)
-    if unroll is None:
-        unroll = _UNROLL_DEFAULT.get() and A.ndim == 2 and A.shape[0] <= UNROLL_MAX
-    return _gj_solve(A, B, unroll=bool(unroll))
+    return _gj_solve(jnp.asarray(A), B, unroll=bool(unroll))
 
 
 @functools.partial(jax.jit, static_argnames=("unroll",))

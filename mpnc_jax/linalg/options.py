@@ -1,0 +1,89 @@
+"""Solver settings as a value: :class:`RiccatiOptions` and its default instance.
+
+Every setting of the Riccati, Stein/Lyapunov and chunked-batching code lives in
+one frozen, hashable pytree with static fields only. It is passed explicitly
+(``options=``) to :func:`~mpnc_jax.linalg.solve_dare`,
+:func:`~mpnc_jax.linalg.solve_care` and their certified variants,
+:func:`~mpnc_jax.linalg.solve_stein`, :func:`~mpnc_jax.linalg.solve_lyapunov`,
+:func:`~mpnc_jax.control.dlqr`, :func:`~mpnc_jax.control.lqr` and the
+:class:`~mpnc_jax.control.SDRE` design. Being static, a different options value
+is a different compiled program (never a stale one); nothing is read from
+module globals at trace time.
+
+    from mpnc_jax.linalg import RiccatiOptions, solve_dare
+    fast = RiccatiOptions(newton_steps=0, check_stability=False)   # uncertified
+    P = solve_dare(A, B, Q, R, options=fast)
+"""
+from __future__ import annotations
+
+from mpnc_jax import pytree
+
+__all__ = ["RiccatiOptions", "DEFAULT_OPTIONS", "UNROLL_MAX"]
+
+#: Largest dimension for which a Gauss-Jordan elimination is unrolled in Python
+#: when ``RiccatiOptions.unroll`` is None (inside chunked vmapped batches).
+UNROLL_MAX = 32
+
+
+def _static(default):
+    return pytree.field(pytree_node=False, default=default)
+
+
+class RiccatiOptions(pytree.PyTreeNode):
+    """Settings of the Riccati / Stein / Lyapunov solvers (all static, hashable).
+
+    Attributes:
+      maxiter: cap on doubling (SDA / SDA-C) iterations.
+      tol: relative increment at which the doubling stops; None: ``max(1e-14, 50 eps)``.
+      newton_steps: Newton refinement steps after the doubling (residual-correction
+        form; one takes ill-conditioned residuals from ~1e-10 to round-off).
+      fallback_newton: cap on Newton iterations of the fallback path, taken where the
+        doubling breaks down (indefinite ``Q - S R^-1 S'``, singular ``R`` in the
+        DARE): Newton from the gain of a regularized problem. 0 disables it.
+      residual_tol: certificate bound on the normwise relative residual; None: sqrt(eps).
+      check_stability: certificate includes the closed-loop stability test. False
+        skips the spectral-radius estimate (``spectral_radius`` is then 0): an
+        *uncertified* solve, for experiments only.
+      stability_margin: the closed loop must satisfy ``rho < 1 - margin`` (DARE:
+        ``rho(A - BK)``; CARE: rho of a balanced Cayley image); None: sqrt(eps).
+      rho_squarings: normalized squarings of the eig-free spectral-radius estimate.
+      smith_maxiter: cap on squared-Smith steps of Stein/Lyapunov solves (2^50 terms).
+      cpu_chunk: vmapped batches larger than this run as ``lax.map`` over vmapped
+        chunks on the CPU backend (``batching.py``); None: never chunk.
+      unroll: Gauss-Jordan eliminations unrolled in Python (True), looped (False), or
+        None: unrolled inside chunked vmapped batches for n <= UNROLL_MAX, looped otherwise.
+    """
+
+    maxiter: int = _static(60)
+    tol: float | None = _static(None)
+    newton_steps: int = _static(1)
+    fallback_newton: int = _static(40)
+    residual_tol: float | None = _static(None)
+    check_stability: bool = _static(True)
+    stability_margin: float | None = _static(None)
+    rho_squarings: int = _static(40)
+    smith_maxiter: int = _static(50)
+    cpu_chunk: int | None = _static(64)
+    unroll: bool | None = _static(None)
+
+    def __post_init__(self):
+        for name in ("maxiter", "newton_steps", "fallback_newton", "rho_squarings", "smith_maxiter"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"RiccatiOptions.{name} must be a non-negative int, got {v!r}")
+        if self.cpu_chunk is not None and (not isinstance(self.cpu_chunk, int) or self.cpu_chunk < 1):
+            raise ValueError(f"RiccatiOptions.cpu_chunk must be a positive int or None, got {self.cpu_chunk!r}")
+        for name in ("tol", "residual_tol", "stability_margin"):
+            v = getattr(self, name)
+            if v is not None and not (float(v) >= 0.0):
+                raise ValueError(f"RiccatiOptions.{name} must be >= 0 or None, got {v!r}")
+
+    def unroll_for(self, n: int, batched: bool) -> bool:
+        """Whether an (n, n) elimination is unrolled (``batched``: inside a chunked vmap rule)."""
+        if self.unroll is not None:
+            return bool(self.unroll)
+        return bool(batched and n <= UNROLL_MAX)
+
+
+#: The default settings (the values the solvers had as module globals before).
+DEFAULT_OPTIONS = RiccatiOptions()
