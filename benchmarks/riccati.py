@@ -24,6 +24,11 @@ import scipy.linalg as sl
 
 from benchmarks._common import time_fn
 from mpnc_jax import solve_care, solve_dare, solve_dare_certified
+from mpnc_jax.linalg import RiccatiOptions
+
+#: The experiment of session 3 (formerly benchmarks/experiment_uncertified.py), as a value:
+#: doubling only, no Newton step, no stability certificate. Not a shipped configuration.
+UNCERTIFIED = RiccatiOptions(newton_steps=0, check_stability=False)
 
 
 def _spd(rng, k):
@@ -79,6 +84,7 @@ def run(quick: bool = False) -> dict:
     single_c = jax.jit(solve_care)
     batched = jax.jit(jax.vmap(solve_dare))
     batched_c = jax.jit(jax.vmap(solve_care))
+    batched_unc = jax.jit(jax.vmap(lambda A, B, Q, R: solve_dare(A, B, Q, R, options=UNCERTIFIED)))
     vg_single = jax.jit(vg)
     vg_batched = jax.jit(jax.vmap(vg))
 
@@ -87,6 +93,7 @@ def run(quick: bool = False) -> dict:
     t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
     t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
     t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)
+    t_batch_unc = time_fn(batched_unc, jA, jB, jQ, jR, repeats=repeats)
     t_vg1 = time_fn(vg_single, *args1, jW[0], repeats=repeats, number=number)
     t_vgb = time_fn(vg_batched, jA, jB, jQ, jR, jW, repeats=repeats)
 
@@ -111,6 +118,10 @@ def run(quick: bool = False) -> dict:
          "per_solve_ms": per_b * ms, "p95_ms": t_batch["p95_s"] / batch * ms,
          "compile_s": t_batch["first_s"], "ratio": sd / per_b,
          "goal": "scipy/jax >= 10", "met": sd / per_b >= 10},
+        {"task": "DARE batch, uncertified (RiccatiOptions)", "n": n, "m": m, "batch": batch,
+         "per_solve_ms": t_batch_unc["median_s"] / batch * ms, "p95_ms": t_batch_unc["p95_s"] / batch * ms,
+         "compile_s": t_batch_unc["first_s"], "ratio": sd / (t_batch_unc["median_s"] / batch),
+         "goal": "experiment (bound)", "met": ""},
         {"task": "DARE value_and_grad single", "n": n, "m": m, "batch": 1,
          "per_solve_ms": t_vg1["median_s"] * ms, "p95_ms": t_vg1["p95_s"] * ms,
          "compile_s": t_vg1["first_s"], "ratio": t_vg1["median_s"] / t_single["median_s"],

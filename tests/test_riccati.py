@@ -338,6 +338,22 @@ def test_large_vmapped_batch_runs_in_chunks_and_matches_scipy():
         np.testing.assert_allclose(g_one(A[i], B[i], Q[i], R[i]), g_batch[i], rtol=1e-9)
 
 
+def test_batch_matches_single_solves_within_documented_tolerance():
+    """batching.py documents: a (chunked, unrolled) vmapped batch is not bit-identical to
+    single solves, but agrees to normwise relative 1e-11 in P (and K) on these classes."""
+    for kind, seed in (("c2d", 31), ("random", 32)):
+        A, B, Q, R = batch(dare_system, kind, seed, 4, 2, count=150)
+        bsol = _vdare(A, B, Q, R)
+        single = jax.jit(solve_dare_certified)
+        worst = 0.0
+        for i in range(0, 150, 7):
+            s = single(A[i], B[i], Q[i], R[i])
+            assert bool(s.ok) and bool(bsol.ok[i])
+            worst = max(worst, float(_relerr(np.asarray(bsol.P[i]), np.asarray(s.P))),
+                        float(_relerr(np.asarray(bsol.K[i]), np.asarray(s.K))))
+        assert worst <= 1e-11, worst
+
+
 # ----------------------------------------------------------------------------- degenerate cases
 
 

@@ -514,6 +514,11 @@ def _make_core(opts: RiccatiOptions, discrete: bool):
         K = _gain(A, B, R, S, Xs, discrete)
         K = jnp.where(jnp.all(jnp.isfinite(K)), K, jnp.zeros_like(K))
         Ac = A - B @ K
+        # Where the closed loop is not stable (a failed certificate) the tangent solve would
+        # diverge: solve with a stable stand-in (0 / -I) so that every derivative order stays
+        # finite; those tangents are zeroed below (and the outputs are masked by the caller).
+        good = valid & (rho < 1.0)
+        Ac = jnp.where(good, Ac, jnp.zeros_like(Ac) if discrete else -jnp.eye(A.shape[0], dtype=A.dtype))
         dAc = dA - dB @ K
         F = (Ac.T @ Xs @ dAc) if discrete else (Xs @ dAc)
         C = F + F.T + _sym(dQ) + K.T @ _sym(dR) @ K
@@ -522,7 +527,7 @@ def _make_core(opts: RiccatiOptions, discrete: bool):
             C = C - dSK - dSK.T
         C = _sym(C)
         dX = stein_linear(Ac.T, C, opts) if discrete else lyapunov_linear(Ac.T, C, opts)
-        dX = jnp.where(valid, dX, jnp.zeros_like(dX))
+        dX = jnp.where(good, dX, jnp.zeros_like(dX))
         f0 = lambda x: np.zeros(np.shape(x), dtype=jax.dtypes.float0)  # noqa: E731
         return out, (dX, f0(iters), f0(converged), jnp.zeros_like(residual), jnp.zeros_like(rho))
 
