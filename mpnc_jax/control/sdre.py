@@ -54,7 +54,7 @@ class SDREGain(NamedTuple):
     ok: jax.Array
 
 
-def _fallback_cost(A, B, Q, R, K, discrete: bool, options: RiccatiOptions) -> jax.Array:
+def _fallback_cost(A, B, Q, R, K, discrete: bool, options: RiccatiOptions = DEFAULT_OPTIONS) -> jax.Array:
     Acl = A - B @ K
     W = Q + K.T @ R @ K
     P = solve_stein(Acl.T, W, options=options) if discrete else solve_lyapunov(Acl.T, W, options=options)
