@@ -1,7 +1,8 @@
 """mpnc_jax: differentiable nonlinear control in JAX.
 
-Riccati solvers, LQR and SDRE control, an open helicopter truth model, and the
-Model Predictive Neural Control (MPNC) method of Wan & Bogdanov.
+Riccati solvers, LQR and SDRE control, the Model Predictive Neural Control (MPNC)
+method of Wan & Bogdanov on a generic plant interface, and plant packages
+(helicopter, quadrotor, cart-pole) registered for the ``mpnc`` CLI.
 
 Precision: Riccati solves, trim and linearization need float64. mpnc_jax does
 not change JAX's global settings at import; call ``mpnc_jax.enable_x64()`` (or
@@ -13,6 +14,8 @@ __version__ = "0.1.0"
 
 from mpnc_jax.control import SDRE, SDREGain, auto_sdc, auto_sdc_joint, dlqr, lqr, sdre_gain
 from mpnc_jax.linalg import (
+    RiccatiError,
+    RiccatiOptions,
     RiccatiSolution,
     discretize,
     expm,
@@ -26,6 +29,8 @@ from mpnc_jax.linalg import (
 )
 
 __all__ = [
+    "RiccatiError",
+    "RiccatiOptions",
     "RiccatiSolution",
     "SDRE",
     "SDREGain",
