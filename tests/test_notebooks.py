@@ -44,10 +44,10 @@ def _run_all():
     return run_all
 
 
-def test_the_five_notebooks_exist():
+def test_the_notebooks_exist():
     names = {p.stem for p in NOTEBOOKS}
     assert names >= {"01_quickstart", "02_helicopter", "03_mpnc", "04_simplification_levels",
-                     "05_bring_your_own_system"}, names
+                     "05_bring_your_own_system", "06_quadrotor"}, names
 
 
 @pytest.mark.skipif(importlib.util.find_spec("nbformat") is None, reason="needs nbformat")
