@@ -465,7 +465,7 @@ def test_short_mpnc_flight_level3(sc):
 
 
 def test_registered_system_builds_the_default_scenario(sc):
-    """``--system mpnc_jax.systems.quadrotor.app:SYSTEM`` (and, once registered, ``quadrotor``)."""
+    """``--system quadrotor`` and ``--system mpnc_jax.systems.quadrotor.app:SYSTEM``."""
     system = registry.get("mpnc_jax.systems.quadrotor.app:SYSTEM")
     assert system.name == "quadrotor"
     assert set(system.controllers) == {"lq", "lq-heading", "sdre", "mpnc"}
@@ -478,8 +478,7 @@ def test_registered_system_builds_the_default_scenario(sc):
     np.testing.assert_array_equal(np.asarray(built.s0), np.asarray(sc.s0))
     with pytest.raises(ValueError, match="speed must lie"):
         system.build(system.speed.max * 1.01)
-    registry.register(system)                   # the in-process registration the lead's BUILTIN entry replaces
-    assert registry.get("quadrotor") is system and "quadrotor" in registry.names()
+    assert registry.get("quadrotor") is system and "quadrotor" in registry.names()   # built in
 
 
 def test_speed_parameter_scales_time_not_geometry():

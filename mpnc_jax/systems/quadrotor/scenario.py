@@ -97,15 +97,15 @@ def quadrotor_optimizer(model: QuadrotorPlant, weights: CostWeights | None = Non
 #: The carried-over rates for the default Crazyflie (equal settings share compiled programs).
 QUADROTOR_OPTIMIZER = quadrotor_optimizer(hover_plant())
 
-#: The quadrotor's MPNC defaults over the generic ones: none. The generic defaults (200
-#: neurons, 25/5, 10 epochs, level 3, alpha 0.7, cost-to-go) fly the whole path (``mpnc
-#: compare``). 50 neurons do nearly as well (quadrotor branch, level 3, key 0, output scale
-#: ``U_MAX``: flight cost 80.2 against 78.0 with 200), but a ``hidden`` entry here would also
-#: override an explicit ``--hidden`` (``mpnc_jax.scenario.mpnc_controller`` cannot tell an
-#: explicit keyword from its default), so it is not set. ``alpha = 0.7`` suits the
-#: quadrotor: the untrained network gives ~0, and 0.3 of the hover LQ gain still stabilizes
-#: the design model at hover (closed-loop spectral radius 0.967 against 0.929 with the
-#: full gain).
+#: The quadrotor's MPNC defaults over the paper's (:func:`mpnc_jax.scenario.mpnc_defaults`;
+#: explicit options win): none. The paper's 200 neurons, 25/5, 10 epochs, level 3,
+#: alpha 0.7 and cost-to-go fly the whole path (``mpnc compare``: flight cost 78.3).
+#: ``{"hidden": 50}`` would make each update about 4 times cheaper for about 3 % more
+#: flight cost (quadrotor branch, level 3, key 0, output scale ``U_MAX``: 80.2 against
+#: 78.0; here, with the box's half span as output scale, 80.5 against 78.3). alpha 0.7
+#: suits the quadrotor: the untrained network gives ~0, and 0.3 of the hover LQ gain still
+#: stabilizes the design model at hover (closed-loop spectral radius 0.967 against 0.929
+#: with the full gain).
 MPNC_DEFAULTS: dict = {}
 
 

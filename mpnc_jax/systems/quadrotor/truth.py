@@ -58,6 +58,7 @@ import jax.numpy as jnp
 
 from mpnc_jax.linalg.solve import gj_solve
 from mpnc_jax.systems.integrate import rk4
+from mpnc_jax.systems.rotations import euler321_body_to_world
 from mpnc_jax.systems.quadrotor.params import QuadrotorParams
 
 __all__ = [
@@ -80,15 +81,12 @@ SPIN = (1.0, -1.0, 1.0, -1.0)
 
 
 def rotation_body_to_ned(phi, theta, psi) -> jax.Array:
-    """``R_nb (3, 3)`` for 3-2-1 Euler angles (rad): ``v_ned = R_nb v_body``."""
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
-    return jnp.stack([
-        jnp.stack([ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp]),
-        jnp.stack([ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp]),
-        jnp.stack([-st, sf * ct, cf * ct]),
-    ])
+    """``R_nb (3, 3)`` for 3-2-1 Euler angles (rad): ``v_ned = R_nb v_body``.
+
+    The shared :func:`mpnc_jax.systems.rotations.euler321_body_to_world` (note its
+    argument order ``psi, theta, phi``), in this package's state order.
+    """
+    return euler321_body_to_world(psi, theta, phi)
 
 
 def euler_rate_matrix(phi, theta) -> jax.Array:
