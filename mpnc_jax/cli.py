@@ -500,9 +500,30 @@ def cmd_sweep(a, status: Status) -> int:
 
 
 def cmd_montecarlo(a, status: Status) -> int:
+    from mpnc_jax import distributed
+
     out = prepare_out(a.out)
+    if a.dist.local_processes is not None:   # this process supervises N local ones
+        child = ["-m", "mpnc_jax.cli", *distributed.strip_options(a.argv, ["--local-processes", "--process-timeout"])]
+        return distributed.launch_local(a.dist.local_processes, child, label="mpnc montecarlo",
+                                        process_timeout=a.dist.process_timeout,
+                                        keeps=f"wind levels already finished are kept in {out}")
+    if distributed.initialize(a.dist):
+        status(f"process {distributed.process_index()} of {distributed.process_count()} "
+               f"(jax.distributed, {len(__import__('jax').local_devices())} local devices)")
+    lead = distributed.process_index() == 0   # only process 0 prints results and writes files
+    if not lead:
+        status.enabled = False
+    try:
+        return _montecarlo(a, status, out, lead)
+    except distributed.ProcessFailure as err:
+        print(f"mpnc montecarlo: error: process {distributed.process_index()}: {err}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+def _montecarlo(a, status: Status, out, lead: bool) -> int:
     system = a.system_obj
-    if a.wind == ["none"] and a.uncertainty == 0.0:
+    if lead and a.wind == ["none"] and a.uncertainty == 0.0:
         print(f"mpnc montecarlo: note: no wind and no uncertainty: all {a.n} flights are identical "
               "(give --wind and/or --uncertainty for a spread)", file=sys.stderr)
     setup_jax(a, status)
@@ -519,24 +540,29 @@ def cmd_montecarlo(a, status: Status) -> int:
     opts = {k: v for k, v in _mpnc_options(a).items() if k != "seed"}
     if a.controller == "mpnc-frozen":
         status("training the frozen MPNC network on the nominal flight")
-        ctrl = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, True, **opts)
+        ctrl = train_frozen_mpnc(sc, a.steps or sc.n_steps, a.seed, lead, **opts)
     else:
         ctrl = make_controller(a.controller, sc, **(opts if a.controller == "mpnc" else {}))
     meta = {"system": system.name, "controller": a.controller, "n": a.n, "wind": a.wind,
+            "processes": __import__("jax").process_count(),
             "uncertainty": a.uncertainty, "seed": a.seed, "chunk": a.chunk, "steps": a.steps or sc.n_steps,
             "speed": a.speed, "mpnc": opts if a.controller.startswith("mpnc") else None}
     results, files = {}, []
     for w in a.wind:
         status(f"flying {a.n} flights, wind {w}, uncertainty {a.uncertainty:g}")
-        res = run_montecarlo(sc, ctrl, a.n, perts[w], a.seed, a.chunk, n_steps=a.steps, progress=True,
+        res = run_montecarlo(sc, ctrl, a.n, perts[w], a.seed, a.chunk, n_steps=a.steps, progress=lead,
                              label=f"montecarlo {a.controller} {w}")
         results[w] = res
+        if not lead:
+            continue
         s = res.summary
         print(f"{a.controller} wind={w} uncertainty={a.uncertainty:g}: n={s['n']} crash rate "
               f"{100 * s['crash_rate']:.1f}% {s['crash_reasons'] or ''}; cost median {s['cost_all']['p50']:.1f} "
               f"(p5 {s['cost_all']['p5']:.1f}, p95 {s['cost_all']['p95']:.1f}); {res.wall_seconds:.1f} s")
         # every finished wind level is on disk before the next one starts
         files = write_outputs(out, results, meta, waypoints=getattr(sc.task, "waypoints", None))
+    if not lead:
+        return EXIT_OK
     _write_timeline(out, status, a.argv)
     print("wrote " + ", ".join(files))
     return EXIT_OK
@@ -650,6 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
     _out_arg(m, "montecarlo.json/.csv and plots", required=True)
     _add_mpnc_options(m)
     _common(m)
+    from mpnc_jax import distributed
+
+    distributed.add_options(m)
     m.set_defaults(fn=cmd_montecarlo)
     return p
 
@@ -696,6 +725,12 @@ def _validate(a) -> None:
             raise UsageError(f"--uncertainty: system {system.name} has no perturbation model")
         if a.steps is not None and a.steps < 1:
             raise UsageError(f"--steps must be >= 1, got {a.steps}")
+        from mpnc_jax import distributed
+
+        try:
+            a.dist = distributed.settings_from_args(a)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
 
 
 def main(argv=None) -> int:

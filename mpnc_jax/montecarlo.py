@@ -174,7 +174,10 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
       seed: run seed (flight ``i`` uses ``fold_in(PRNGKey(seed), i)``; also the controller's
         init key, e.g. the MPNC network initialization, shared by all flights).
       chunk: flights per compiled call (default: all ``n``); ``1 <= chunk <= n``.
-      mesh: ``jax.sharding.Mesh`` with axis ``"batch"`` (default: all devices).
+      mesh: ``jax.sharding.Mesh`` with axis ``"batch"`` (default: all devices; in a
+        ``jax.distributed`` job of several processes, chunks are dealt round-robin over
+        the processes, each flying on its local devices, and every process returns all
+        rows: :mod:`mpnc_jax.distributed`; default chunk there ``ceil(n / processes)``).
       n_steps: samples per flight (default: the scenario's).
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
@@ -193,15 +196,22 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
     setup = MCSetup(model=sc.model, controller=controller, task=sc.task, weights=sc.weights, monitor=sc.monitor,
                     perturbation=perturbation, s0=sc.s0, ctrl_key=jax.random.PRNGKey(int(seed)), n_steps=n_steps,
                     path_every=int(path_every))
-    M = n if chunk is None else int(chunk)
-    bar = Progress(-(-n // M), desc=label, enabled=progress)
+    nproc = jax.process_count()
+    if chunk is None:   # several processes: one chunk each by default (give --chunk for equal rows to 1 process)
+        M = -(-n // nproc) if mesh is None else n
+    else:
+        M = int(chunk)
+    bar = Progress(-(-n // M), desc=label, enabled=progress and jax.process_index() == 0)
     outs = []
     t0 = time.perf_counter()
-    for start in range(0, n, M):
-        stop = min(start + M, n)
-        out = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh, pad_to=M)
-        outs.append(out)
-        bar.update(1, crashed=int(np.sum(out["crash_code"] != 0)))
+    if nproc > 1 and mesh is None:
+        outs = _distributed_chunks(setup, seed, n, M, bar)
+    else:
+        for start in range(0, n, M):
+            stop = min(start + M, n)
+            out = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh, pad_to=M)
+            outs.append(out)
+            bar.update(1, crashed=int(np.sum(out["crash_code"] != 0)))
     bar.close()
     wall = time.perf_counter() - t0
     cat = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *outs)
@@ -223,6 +233,39 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
             r[k] = float(v[i])
         rows.append(r)
     return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall)
+
+
+_DIST_CALLS = [0]
+
+
+def _distributed_chunks(setup: MCSetup, seed: int, n: int, M: int, bar) -> list:
+    """Chunks of ``M`` flights dealt round-robin over the processes of a ``jax.distributed`` job.
+
+    Each process flies its chunks on its local devices (the same compiled shape as a
+    1-process run with chunk ``M``) and publishes each chunk's outputs as it finishes;
+    then every process collects the others' (the coordination service's key-value
+    store, :func:`mpnc_jax.distributed.fetch`: a lost process fails the call by name).
+    Returns the chunks' outputs in flight order.
+    """
+    from mpnc_jax import distributed
+    from mpnc_jax.sharding import batch_mesh
+
+    _DIST_CALLS[0] += 1   # every process calls run_montecarlo in the same order
+    tag = f"mc/{_DIST_CALLS[0]}"
+    P, me = jax.process_count(), jax.process_index()
+    mesh = batch_mesh(jax.local_devices())
+    starts = list(range(0, n, M))
+    outs: list = [None] * len(starts)
+    for c in range(me, len(starts), P):
+        start, stop = starts[c], min(starts[c] + M, n)
+        outs[c] = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh, pad_to=M)
+        distributed.publish(f"{tag}/{c}", outs[c])
+        bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
+    for c in range(len(starts)):
+        if outs[c] is None:
+            outs[c] = distributed.fetch(f"{tag}/{c}", c % P)
+            bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
+    return outs
 
 
 def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoints=None) -> list[str]:

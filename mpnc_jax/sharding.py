@@ -84,7 +84,7 @@ def _place(tree, sharding):
 
 
 def _gather(tree):
-    if jax.process_count() > 1:
+    if jax.process_count() > 1 and not all(a.is_fully_addressable for a in jax.tree.leaves(tree)):
         from jax.experimental import multihost_utils
 
         return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
