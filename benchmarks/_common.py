@@ -215,10 +215,22 @@ class RowStore:
 
     def _append(self, row: dict) -> None:
         if self.path is not None:
-            with open(self.path, "a") as f:
-                f.write(json.dumps(row, default=_json_default) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+            import fcntl
+
+            with open(self.path, "a") as f:   # several processes of one job may share the store
+                fcntl.flock(f, fcntl.LOCK_EX)
+                try:
+                    f.write(json.dumps(row, default=_json_default) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+                finally:
+                    fcntl.flock(f, fcntl.LOCK_UN)
+
+    def refresh(self) -> dict[str, dict]:
+        """Read the file again (rows other processes of the job appended); returns ``done``."""
+        if self.path is not None:
+            self.done.update(self._read(self.path))
+        return self.done
 
     def run(self, key: str, settings: dict, fn: Callable[[], dict]) -> dict:
         """Row ``key``: the stored one if finished before, else ``{**settings, **fn()}`` (recorded)."""

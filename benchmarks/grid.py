@@ -63,11 +63,36 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=12 if quick else None,
                    help="samples per flight (default: the whole path; quick 12)")
     p.add_argument("--level", default="3", help="simplification level (default 3)")
+    from mpnc_jax import distributed
+
+    distributed.add_options(p)
     return p
+
+
+def _distributed(a, quick, out, argv):
+    """Multi-process set-up (README, "Beyond one machine"); returns (process index, count)."""
+    from mpnc_jax import distributed
+
+    try:
+        ds = distributed.settings_from_args(a)
+    except ValueError as err:
+        raise SystemExit(f"python -m benchmarks grid: error: {err}") from None
+    if (ds.local_processes is not None or distributed.wants_distributed(ds)) and not out:
+        raise SystemExit("python -m benchmarks grid: error: several processes need --out DIR "
+                         "(the shared row store they write into)")
+    if ds.local_processes is not None:   # this process supervises N local ones
+        child = ["-m", "benchmarks", "grid", *(["--quick"] if quick else []), "--out", str(out),
+                 *distributed.strip_options(argv, ["--local-processes", "--process-timeout"])]
+        raise SystemExit(distributed.launch_local(
+            ds.local_processes, child, label="python -m benchmarks grid", process_timeout=ds.process_timeout,
+            keeps=f"finished rows are kept in {out}/grid.jsonl (a rerun resumes)"))
+    distributed.initialize(ds)
+    return distributed.process_index(), distributed.process_count()
 
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = options(quick).parse_args(list(argv or []))
+    me, nproc = _distributed(a, quick, out, list(argv or []))
     hiddens = [int(h) for h in a.hidden.split(",")]
     hus = [tuple(int(v) for v in s.split("/")) for s in a.hu.split(",")]
     phis = [s.strip() == "on" for s in a.phi.split(",")]
@@ -75,20 +100,34 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     heli = sc.name == "helicopter"   # the paper's Table 2 is the helicopter's
     steps_s = a.steps if a.steps is not None else "all"
     configs = [(h, n, u, ph) for ph in phis for h in hiddens for (n, u) in hus]
-    store = RowStore(out, "grid", progress_desc="grid", total=len(configs) + 1)
     sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
-    rows = [store.run(f"sdre|steps={steps_s}|{sys_key}", {"controller": "sdre", "steps": steps_s, **sys_settings,
-                                                          "paper_cost": PAPER_SDRE if heli else "n/a"},
-                      lambda: sdre_row(sc, a.steps))]
+    # work items (key, settings, fn): the SDRE row, then the MPNC configurations
+    items = [(f"sdre|steps={steps_s}|{sys_key}", {"controller": "sdre", "steps": steps_s, **sys_settings,
+                                                  "paper_cost": PAPER_SDRE if heli else "n/a"},
+              lambda: sdre_row(sc, a.steps))]
     for (h, n, u, ph) in configs:
         settings = {"controller": "mpnc", "level": a.level, "hidden": h, "horizon": n, "update": u,
                     "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, **sys_settings,
                     "paper_cost": PAPER_TABLE2.get((h, n, u, ph), "n/a") if heli else "n/a"}
         key = "|".join(f"{k}={v}" for k, v in settings.items() if k != "paper_cost")
-        rows.append(store.run(key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_flight(
+        items.append((key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_flight(
             sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph, steps=a.steps,
             progress=f"grid {h} {n}/{u} phi={'on' if ph else 'off'}")))
+    # several processes: item i is process (i % count)'s; each compiles and flies only its own and
+    # appends its rows to the one store; after a barrier process 0 reads them all back and reports
+    mine = [it for i, it in enumerate(items) if i % nproc == me]
+    store = RowStore(out, "grid", progress_desc="grid" if me == 0 else None, total=len(mine))
+    for key, settings, fn in mine:
+        store.run(key, settings, fn)
     store.close()
+    if nproc > 1:
+        from mpnc_jax import distributed
+
+        distributed.barrier("grid")
+        if me != 0:
+            raise SystemExit(0)   # process 0 writes the report
+    done = store.refresh()
+    rows = [dict(done.get(key) or {"key": key, **settings, "status": "missing"}) for key, settings, _ in items]
     for r in rows:
         r["entry"] = _entry(r)
         if r.get("paper_cost") is None:
