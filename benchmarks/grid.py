@@ -117,17 +117,20 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     # appends its rows to the one store; after a barrier process 0 reads them all back and reports
     mine = [it for i, it in enumerate(items) if i % nproc == me]
     store = RowStore(out, "grid", progress_desc="grid" if me == 0 else None, total=len(mine))
-    for key, settings, fn in mine:
-        store.run(key, settings, fn)
+    ran = {key: store.run(key, settings, fn) for key, settings, fn in mine}
     store.close()
     if nproc > 1:
         from mpnc_jax import distributed
 
-        distributed.barrier("grid")
+        try:
+            distributed.barrier("grid")
+        except distributed.ProcessFailure as err:
+            distributed.fail("python -m benchmarks grid", err)
         if me != 0:
             raise SystemExit(0)   # process 0 writes the report
     done = store.refresh()
-    rows = [dict(done.get(key) or {"key": key, **settings, "status": "missing"}) for key, settings, _ in items]
+    rows = [dict(ran.get(key) or done.get(key) or {"key": key, **settings, "status": "missing"})
+            for key, settings, _ in items]
     for r in rows:
         r["entry"] = _entry(r)
         if r.get("paper_cost") is None:

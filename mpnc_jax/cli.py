@@ -517,8 +517,7 @@ def cmd_montecarlo(a, status: Status) -> int:
     try:
         return _montecarlo(a, status, out, lead)
     except distributed.ProcessFailure as err:
-        print(f"mpnc montecarlo: error: process {distributed.process_index()}: {err}", file=sys.stderr)
-        return EXIT_FAILED
+        distributed.fail("mpnc montecarlo", err, EXIT_FAILED)
 
 
 def _montecarlo(a, status: Status, out, lead: bool) -> int:

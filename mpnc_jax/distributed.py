@@ -149,8 +149,10 @@ def initialize(s: Settings) -> bool:
         kw["num_processes"] = s.num_processes
     if s.process_id is not None:
         kw["process_id"] = s.process_id
-    jax.distributed.initialize(**kw, initialization_timeout=max(t, 60), heartbeat_timeout_seconds=t,
-                               shutdown_timeout_seconds=t)
+    # JAX's own heartbeat is the backstop (it aborts every process of the job); ours, in
+    # fetch(), fires first and names the lost process
+    jax.distributed.initialize(**kw, initialization_timeout=max(t, 60), heartbeat_timeout_seconds=2 * t + 10,
+                               shutdown_timeout_seconds=2 * t + 10)
     global _TIMEOUT
     _TIMEOUT = float(s.process_timeout)
     start_heartbeat(kv=True)
@@ -174,6 +176,16 @@ def share(items: Sequence, index: int | None = None, count: int | None = None) -
     index = process_index() if index is None else index
     count = process_count() if count is None else count
     return [x for i, x in enumerate(items) if i % count == index]
+
+
+def fail(label: str, err: BaseException, code: int = 1):
+    """Report a lost process (one line on stderr) and leave at once.
+
+    ``os._exit``: JAX's exit-time shutdown would wait for the lost process, then abort.
+    """
+    print(f"{label}: error: process {process_index()}: {err}", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(code)
 
 
 # --- exchange through the coordination service's key-value store ---------------------------
