@@ -25,6 +25,7 @@ REGISTRY: dict[str, str] = {
     "grid": "benchmarks.grid",
     "peers": "benchmarks.peers",
     "startup": "benchmarks.startup",
+    "distributed": "benchmarks.distributed",
 }
 
 
