@@ -1,6 +1,16 @@
-"""Strict settings for the whole suite: float64 and no silent rank promotion."""
+"""Strict settings for the whole suite: float64 and no silent rank promotion.
+
+The CLI's persistent compilation cache is off for the whole session (``MPNC_CACHE_DIR=off``,
+inherited by CLI subprocesses): an in-process ``cli.main`` would otherwise point JAX's
+process-wide cache at a directory for every later test, and CLI processes would write
+into the user's cache. Tests of the cache pass ``--cache-dir`` explicitly.
+"""
+import os
+
 import jax
 import pytest
+
+os.environ["MPNC_CACHE_DIR"] = "off"
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -36,12 +36,14 @@ def test_trim_json_has_the_documented_keys(capsys):
 
 def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     out = tmp_path / "run"
-    assert cli.main(["fly", "--controller", "sdre", "--out", str(out), "--cache-dir", str(tmp_path / "cache")]) == 0
+    # in-process: no persistent cache (it would stay configured for the rest of the test process;
+    # the cache itself is tested in a CLI subprocess below)
+    assert cli.main(["fly", "--controller", "sdre", "--out", str(out), "--no-cache"]) == 0
     cap = capsys.readouterr()
     assert "sdre" in cap.out and "cost" in cap.out
-    # status lines say what the set-up is doing, and where the compilation cache is (the hover
-    # trim may already be cached in this test process, so its lines are not required here)
-    for phrase in ("compilation cache: " + str(tmp_path / "cache"), "designing the hover LQ gain", "compiling"):
+    # status lines say what the set-up is doing (the hover trim may already be cached in this
+    # test process, so its lines are not required here)
+    for phrase in ("compilation cache: off", "designing the hover LQ gain", "compiling"):
         assert phrase in cap.err, phrase
     res = json.loads((out / "result.json").read_text())
     for k in ("system", "controller", "speed", "cost", "crashed", "crash_time_s", "rms_position_error",
@@ -62,7 +64,7 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
 def test_a_cli_process_writes_and_reuses_the_persistent_cache(tmp_path):
     # a fresh process (JAX fixes its cache at the first compile, so not in-process)
     cache = tmp_path / "cache"
-    cmd = [sys.executable, "-m", "mpnc_jax.cli", "trim", "--json", "--cache-dir", str(cache)]
+    cmd = [sys.executable, "-m", "mpnc_jax.cli", "trim", "--json", "--cache-dir", str(cache)]   # flag beats env
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
     assert f"compilation cache: {cache}" in first.stderr
@@ -151,6 +153,9 @@ def test_montecarlo_says_when_its_flights_are_identical(tmp_path, capsys, no_wor
 
 
 def test_cache_location_follows_flag_and_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv("MPNC_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg0"))
+    assert cli.default_cache_dir() == str(tmp_path / "xdg0" / "mpnc_jax" / "jax")
     monkeypatch.setenv("MPNC_CACHE_DIR", str(tmp_path / "env-cache"))
     assert cli.default_cache_dir() == str(tmp_path / "env-cache")
     for off in ("off", "0", ""):
