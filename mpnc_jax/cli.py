@@ -18,10 +18,11 @@ created and tested for writing at start, and results are written as soon as
 they exist (each flight's JSON and trajectory first, plots after them), so a
 later failure loses nothing computed.
 
-Compilation cache: JAX's persistent compilation cache is on by default, in
-``$MPNC_CACHE_DIR`` or else ``$XDG_CACHE_HOME/mpnc_jax/jax`` (``~/.cache/mpnc_jax/jax``);
-``--cache-dir DIR`` moves it, ``--no-cache`` or ``MPNC_CACHE_DIR=off`` turns it off.
-One status line says where it is.
+Cache: on by default, in ``$MPNC_CACHE_DIR`` or else ``$XDG_CACHE_HOME/mpnc_jax``
+(``~/.cache/mpnc_jax``): JAX's persistent compilation cache in ``jax/``, the systems'
+set-up (the helicopter's trimmed hover plant, keyed by parameters and code version) in
+``plants/``. ``--cache-dir DIR`` moves it, ``--no-cache`` or ``MPNC_CACHE_DIR=off`` turns
+it off. One status line says where it is.
 
 Exit status: 0 done (every flight flown to the end); 1 failed (trim did not
 converge, or an error while running); 2 usage error (nothing was run);
@@ -194,33 +195,37 @@ def default_cache_dir() -> str | None:
     if env is not None:
         return None if env.strip().lower() in ("", "0", "off", "none", "false") else env
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "mpnc_jax", "jax")
+    return os.path.join(base, "mpnc_jax")
 
 
 def setup_jax(a, status: Status) -> None:
-    """float64, and the persistent compilation cache (every program, however small)."""
+    """float64, and the caches: JAX's persistent compilation cache (every program, however
+    small) in ``CACHE/jax`` and the systems' set-up cache (e.g. trimmed plants) in
+    ``CACHE/plants``. Sets ``a.plant_cache`` (None when off)."""
     import jax
 
     import mpnc_jax
 
     mpnc_jax.enable_x64()
+    a.plant_cache = None
     cache = None if a.no_cache else (a.cache_dir or default_cache_dir())
     if cache is None:
         status("compilation cache: off")
         return
     try:
-        os.makedirs(cache, exist_ok=True)
+        os.makedirs(os.path.join(cache, "jax"), exist_ok=True)
     except OSError as err:
         status(f"compilation cache: off ({cache} not writable: {err.strerror or err})")
         return
-    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_compilation_cache_dir", os.path.join(cache, "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    a.plant_cache = os.path.join(cache, "plants")
     status(f"compilation cache: {cache} (--no-cache or MPNC_CACHE_DIR=off to disable)")
 
 
 def _scenario(a, status: Status):
-    return a.system_obj.build(a.speed, status=status)
+    return a.system_obj.build(a.speed, status=status, cache_dir=getattr(a, "plant_cache", None))
 
 
 def _mpnc_options(a) -> dict:
@@ -605,8 +610,8 @@ def _montecarlo(a, status: Status, out, lead: bool) -> int:
 def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("set-up")
     g.add_argument("--cache-dir", default=None, metavar="DIR",
-                   help="JAX persistent compilation cache directory (default: $MPNC_CACHE_DIR, "
-                        "else ~/.cache/mpnc_jax/jax)")
+                   help="cache directory: compiled programs in DIR/jax, trimmed plants in DIR/plants "
+                        "(default: $MPNC_CACHE_DIR, else ~/.cache/mpnc_jax)")
     g.add_argument("--no-cache", action="store_true", help="run without the persistent compilation cache")
     g.add_argument("--quiet", action="store_true", help="no status lines on stderr")
 

@@ -21,6 +21,7 @@ Stage cost (eq. 3) is scored with ``CostWeights`` from :mod:`mpnc_jax.mpnc.cost`
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import time
 from typing import Any, NamedTuple
 
@@ -358,12 +359,20 @@ def metrics(records: StepRecord, final: FlightState, dt: float, model, task) -> 
     return out
 
 
+@functools.partial(jax.jit, static_argnums=(7,))
+def _metrics_jit(scored, cost, e, u, c, code, crash_step, dt, model, task):
+    recs = StepRecord(None, None, None, None, e, u, c, cost, scored, None)
+    return metrics(recs, FlightState(None, None, None, code, crash_step), dt, model, task)
+
+
 def flight_metrics(records: StepRecord, final: FlightState, spec: FlightSpec) -> dict:
     """Scalar summary of one flight (Python numbers; JSON-able): :func:`metrics` plus
     ``flight_time_s``, ``position_units`` and the crash fields of :func:`crash_summary`
     (reasons from ``spec.monitor.reasons``)."""
     dt = float(spec.model.dt)
-    m = jax.device_get(metrics(records, final, dt, spec.model, spec.task))
+    # one compiled program instead of ~20 eager operations (each its own compile)
+    m = jax.device_get(_metrics_jit(records.scored, records.cost, records.e, records.u, records.c, final.code,
+                                    final.crash_step, dt, spec.model, spec.task))
     out = {k: (int(v) if k in ("crash_code", "crash_step", "scored_steps") else float(v)) for k, v in m.items()}
     out["flight_time_s"] = out["scored_steps"] * dt
     if spec.task.position_index is not None:

@@ -88,13 +88,23 @@ class System:
     perturbation: Callable | None = None
     wind_levels: tuple = ("none",)
 
-    def build(self, speed=None, status=None):
-        """The system's scenario (at ``speed`` when it has one; its default when None)."""
+    def build(self, speed=None, status=None, cache_dir=None):
+        """The system's scenario (at ``speed`` when it has one; its default when None).
+
+        ``cache_dir``: a directory the scenario may keep expensive set-up in across
+        processes (the helicopter keeps its trimmed hover plant there); passed only to
+        scenario builders that take a ``cache_dir`` keyword.
+        """
+        import inspect
+
+        kw = {"status": status}
+        if cache_dir is not None and "cache_dir" in inspect.signature(self.scenario).parameters:
+            kw["cache_dir"] = cache_dir
         if self.speed is None:
             if speed is not None:
                 raise ValueError(f"system {self.name!r} has no speed parameter")
-            return self.scenario(status=status)
-        return self.scenario(speed=self.speed.check(self.speed.default if speed is None else speed), status=status)
+            return self.scenario(**kw)
+        return self.scenario(speed=self.speed.check(self.speed.default if speed is None else speed), **kw)
 
 
 _REGISTERED: dict[str, System] = {}

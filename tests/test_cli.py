@@ -68,11 +68,11 @@ def test_a_cli_process_writes_and_reuses_the_persistent_cache(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
     assert f"compilation cache: {cache}" in first.stderr
-    entries = set(os.listdir(cache))
+    entries = set(os.listdir(cache / "jax"))
     assert entries                                   # the compiled programs were written
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and json.loads(second.stdout) == json.loads(first.stdout)
-    assert set(os.listdir(cache)) == entries         # reused: nothing new to compile
+    assert set(os.listdir(cache / "jax")) == entries   # reused: nothing new to compile
     off = subprocess.run(cmd[:-2] + ["--no-cache"], capture_output=True, text=True, timeout=600)
     assert off.returncode == 0 and "compilation cache: off" in off.stderr
 
@@ -155,7 +155,7 @@ def test_montecarlo_says_when_its_flights_are_identical(tmp_path, capsys, no_wor
 def test_cache_location_follows_flag_and_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("MPNC_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg0"))
-    assert cli.default_cache_dir() == str(tmp_path / "xdg0" / "mpnc_jax" / "jax")
+    assert cli.default_cache_dir() == str(tmp_path / "xdg0" / "mpnc_jax")
     monkeypatch.setenv("MPNC_CACHE_DIR", str(tmp_path / "env-cache"))
     assert cli.default_cache_dir() == str(tmp_path / "env-cache")
     for off in ("off", "0", ""):
@@ -163,7 +163,7 @@ def test_cache_location_follows_flag_and_environment(monkeypatch, tmp_path):
         assert cli.default_cache_dir() is None
     monkeypatch.delenv("MPNC_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert cli.default_cache_dir() == str(tmp_path / "xdg" / "mpnc_jax" / "jax")
+    assert cli.default_cache_dir() == str(tmp_path / "xdg" / "mpnc_jax")
 
 
 def _subparsers(parser):

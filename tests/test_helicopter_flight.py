@@ -79,3 +79,21 @@ def test_sdre_tracks_the_test_path_at_20_ftps(sc):
     # the flight ends near the final hover point
     end = np.asarray(sc.task.path.waypoints)[-1]
     assert np.linalg.norm(np.asarray(res.final.s[9:12]) - end) < 10.0
+
+
+def test_hover_plant_cache_returns_the_same_plant_bit_for_bit(tmp_path):
+    from mpnc_jax.systems.helicopter.plant import _plant_key, hover_plant
+    from mpnc_jax.systems.helicopter.params import HelicopterParams
+
+    lines = []
+    a = hover_plant(altitude_ft=100.0, cache_dir=str(tmp_path), status=lines.append)
+    assert any("trimming" in ln for ln in lines) and len(list(tmp_path.iterdir())) == 1
+    lines.clear()
+    b = hover_plant(altitude_ft=100.0, cache_dir=str(tmp_path), status=lines.append)
+    assert any("from the cache" in ln for ln in lines) and not any("trimming" in ln for ln in lines)
+    for f in ("c_trim", "s_trim", "B_r"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    # the key follows the parameters and the altitude
+    p = HelicopterParams()
+    assert _plant_key(p, 100.0) != _plant_key(p, 200.0)
+    assert _plant_key(p, 100.0) != _plant_key(p.replace(mass=1.01 * p.mass), 100.0)

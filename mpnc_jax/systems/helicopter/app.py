@@ -13,10 +13,10 @@ from mpnc_jax.systems.helicopter.trim import check_trim_point
 from mpnc_jax.systems.helicopter.wind import WIND_LEVELS
 
 
-def _scenario(speed: float = 20.0, status=None):
+def _scenario(speed: float = 20.0, status=None, cache_dir=None):
     from mpnc_jax.systems.helicopter.scenario import helicopter_scenario
 
-    return helicopter_scenario(speed, status=status)
+    return helicopter_scenario(speed, status=status, cache_dir=cache_dir)
 
 
 def _trim_report(speed: float, altitude: float, status=None) -> dict:

@@ -99,12 +99,51 @@ class HelicopterPlant(Plant):
         return s.at[8].set(jnp.asarray(psi, s.dtype))
 
 
-def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0, *, status=None) -> HelicopterPlant:
+def _plant_key(params: HelicopterParams, altitude_ft: float) -> str:
+    """Key of a trimmed hover plant: parameters, altitude, and the code and JAX version
+    that computed it (every source file of the helicopter model and the linear solve)."""
+    import hashlib
+    from pathlib import Path
+
+    import mpnc_jax
+
+    h = hashlib.sha256()
+    for part in (mpnc_jax.__version__, jax.__version__, repr(float(altitude_ft)), repr(jax.tree.structure(params))):
+        h.update(part.encode())
+    for leaf in jax.tree.leaves(params):
+        h.update(np.asarray(leaf).tobytes())
+    here = Path(__file__).resolve().parent
+    for f in sorted(here.glob("*.py")) + [here.parent.parent / "linalg" / "solve.py"]:
+        h.update(f.read_bytes())
+    return h.hexdigest()[:32]
+
+
+def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0, *, status=None,
+                cache_dir=None) -> HelicopterPlant:
     """Trim at hover at ``altitude_ft`` and build the plant (eager; needs float64).
 
     ``status``: optional callable told one line per phase (trimming, linearizing).
+    ``cache_dir``: optional directory where the trim and the linearization are kept
+    (``helicopter-hover-<key>.npz``, keyed by the parameters, the altitude and the code and
+    JAX versions); a later call with the same key loads them, bit for bit, instead of
+    trimming again.
     """
+    import os
+
     params = HelicopterParams() if params is None else params
+    path = None
+    if cache_dir is not None:
+        path = os.path.join(cache_dir, f"helicopter-hover-{_plant_key(params, altitude_ft)}.npz")
+        if os.path.exists(path):
+            try:
+                with np.load(path) as z:
+                    plant = HelicopterPlant(params=params, c_trim=jnp.asarray(z["c_trim"]),
+                                            s_trim=jnp.asarray(z["s_trim"]), B_r=jnp.asarray(z["B_r"]))
+                if status is not None:
+                    status(f"hover trim and linearization from the cache ({path})")
+                return plant
+            except (OSError, KeyError, ValueError):
+                pass   # unreadable entry: compute it again and overwrite
     tr = trim(params, 0.0, altitude_ft, status=status)
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
@@ -115,7 +154,16 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
     # only when it is dynamic); rows come out in controller order
     keep = tuple(range(12)) + tuple(int(i) for i in fast_indices(params))
     B_r = _quasi_steady_B(A, B, keep)
-    return HelicopterPlant(params=params, c_trim=tr.c, s_trim=tr.s, B_r=B_r)
+    plant = HelicopterPlant(params=params, c_trim=tr.c, s_trim=tr.s, B_r=B_r)
+    if path is not None:
+        try:
+            os.makedirs(cache_dir, exist_ok=True)
+            tmp = f"{path}.{os.getpid()}.tmp.npz"
+            np.savez(tmp, c_trim=np.asarray(tr.c), s_trim=np.asarray(tr.s), B_r=np.asarray(B_r))
+            os.replace(tmp, path)
+        except OSError:
+            pass   # a read-only cache costs only the next trim
+    return plant
 
 
 @functools.partial(jax.jit, static_argnames="keep")

@@ -58,18 +58,19 @@ def _start_state(plant: HelicopterPlant, path):
 
 
 def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plant: HelicopterPlant | None = None,
-                        weights: CostWeights | None = None, status=None) -> Scenario:
+                        weights: CostWeights | None = None, status=None, cache_dir=None) -> Scenario:
     """The paper's test flight at target ``speed`` ft/s: plant trimmed in hover at the start.
 
     ``speed`` must lie in ``(0, paper_max_speed()]`` (52.6 ft/s; ``ValueError``
     otherwise). The hover plant (trim + quasi-steady control linearization) is
     cached per altitude within the process. ``status``: optional callable told one
-    line per set-up phase (trimming, linearizing, designing).
+    line per set-up phase (trimming, linearizing, designing). ``cache_dir``: where the
+    trimmed hover plant is kept across processes (:func:`hover_plant`).
     """
     check_speed(speed)
     if plant is None:
         if altitude_ft not in _PLANT_CACHE:
-            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status)
+            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status, cache_dir=cache_dir)
         plant = _PLANT_CACHE[altitude_ft]
     path = paper_path(speed)
     task = PathTask(path=path, trim_attitude=plant.trim_attitude, dt=plant.dt)
