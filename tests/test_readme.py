@@ -10,7 +10,7 @@ README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 def test_quickstart_runs_as_written():
     text = README.read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    quick = next(b for b in blocks if "solve_dare_certified" in b and "helicopter_scenario" in b)
+    quick = next(b for b in blocks if "solve_dare_certified" in b and "make_controller" in b)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         exec(compile(quick, "README.md quickstart", "exec"), {"__name__": "__readme__"})
