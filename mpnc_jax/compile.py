@@ -3,11 +3,8 @@
 mpnc_jax's programs are long chains of small kernels (the rotor's blade grid,
 12 x 12 Riccati doublings, RK4 stages). On XLA:CPU of jaxlib 0.10 the MLIR-based
 "fusion emitters" cost far more compile time and compiler memory than the
-classic emitters and buy no run time. Measured on the 2-core development VM
-(``benchmarks/RESULTS.md``, "Compile time"), with ``xla_cpu_use_fusion_emitters``
-off: the accurate-level MPNC update compiled in 18.4 s instead of 23.4 s, one
-SDRE flight in 3.6 s instead of 5.9 s, the process peaked at 1.1 GiB instead of
-1.9 GiB. Newer XLA builds (jaxlib 0.12) removed that option and reject it.
+classic emitters and buy no run time (the measurements: ``benchmarks/RESULTS.md``,
+"Compile time"). Newer XLA builds (jaxlib 0.12) removed that option and reject it.
 
 So options are *requested*, not imposed: :func:`accepted_options` probes the
 running XLA once per (backend, option, value) by compiling a one-operation

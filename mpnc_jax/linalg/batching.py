@@ -1,9 +1,8 @@
 """CPU-friendly batching of small-matrix loops: ``vmap`` in chunks.
 
-Measured on the 2-core development VM (jax 0.10.2; ``benchmarks/RESULTS.md``,
-"Riccati: why chunks"): a ``jit(vmap(solve_dare))`` over 1000 systems (n = 12) cost 197 us
-per solve, while the same solves as ``lax.map`` over 20 chunks of a vmapped 50
-cost 85 us. Above a size threshold XLA:CPU splits every kernel of the batched
+Why (measurements: ``benchmarks/RESULTS.md``, "Riccati: why chunks"): a wide
+``jit(vmap(solve_dare))`` cost over twice as much per solve as the same solves as
+``lax.map`` over vmapped chunks. Above a size threshold XLA:CPU splits every kernel of the batched
 doubling loop over its thread pool, and for kernels this small the hand-off
 between cores costs more than the split gains; chunks stay under the threshold
 and run each kernel on one core, back to back.

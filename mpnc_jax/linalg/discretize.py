@@ -68,8 +68,8 @@ def _expm_primal(A: jax.Array, max_squarings: int, unroll: bool = False) -> jax.
 @functools.lru_cache(maxsize=None)
 def _expm_chunked(max_squarings: int):
     """:func:`_expm_primal` at a fixed cap with the chunked CPU vmap rule (``batching.py``):
-    under ``vmap`` its Pade solve is traced unrolled (measured for the helicopter's
-    16 x 16 exponentials in a batch of 64: 19.7 -> 10.3 us each; RESULTS.md, session 3)."""
+    under ``vmap`` its Pade solve is traced unrolled (about twice as fast in batches;
+    ``benchmarks/RESULTS.md``, session 3)."""
     opts = DEFAULT_OPTIONS
 
     def batched(A):

@@ -11,10 +11,9 @@ choice is piecewise constant) and run on any backend.
 They are meant for the small systems of control work (n up to a few dozen).
 Cost is O(n^2 (n + k)). The elimination is either a ``lax.fori_loop`` over one
 step (compact: the default) or unrolled in Python (``n`` copies of the step),
-chosen by the static ``unroll`` argument. Measured on the 2-core development VM
-(``benchmarks/RESULTS.md``, "Compile time"): unrolling pays only in wide vmapped
-batches (1000 DAREs: 87 us per solve unrolled, 230 us looped), while in unbatched
-programs it costs compile time for little or no run time. The Riccati and Stein
+chosen by the static ``unroll`` argument. Unrolling pays only in wide vmapped
+batches, while in unbatched programs it costs compile time for little or no run
+time (``benchmarks/RESULTS.md``, "Compile time"). The Riccati and Stein
 solvers pass ``unroll`` from their :class:`~mpnc_jax.linalg.RiccatiOptions`
 (``unroll=None`` there: unrolled inside chunked vmapped batches only).
 """

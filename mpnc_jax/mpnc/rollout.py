@@ -11,8 +11,8 @@ of a Jacobian strategy (``strategy.first`` / ``strategy.later``, see
 cost-to-go on, the scan runs ``N + 1`` evaluations of the rule's matrices: the
 last one, at ``x_N``, only supplies ``P_N`` (its stage cost is not counted and
 the state after it is discarded), so the program holds one SDC + Riccati call
-site instead of two (measured: the accurate update compiled in 9.6 s instead of
-11.8 s, ``benchmarks/RESULTS.md``), for one extra truth step per epoch.
+site instead of two (a faster compile, ``benchmarks/RESULTS.md``), for one extra
+truth step per epoch.
 """
 from __future__ import annotations
 

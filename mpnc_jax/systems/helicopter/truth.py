@@ -143,11 +143,9 @@ def with_qs_tail_inflow(p: HelicopterParams, s: jax.Array, wind_ned: jax.Array |
 
 #: ``deriv`` under ``jax.checkpoint``: reverse mode through :func:`step` saves each RK
 #: stage's inputs and recomputes the stage in the backward pass, instead of stacking
-#: the hundreds of scalar intermediates of the rotor and airframe as scan residuals.
-#: Measured (2-core VM, ``benchmarks/RESULTS.md``, "Compile time"): the VJP of one
-#: step compiled in 3.9 s instead of 5.7 s and ran in 489 us instead of 785 us; the
-#: accurate MPNC update compiled in 7.0 s instead of 9.6 s. Forward mode and plain
-#: evaluation are unchanged.
+#: the hundreds of scalar intermediates of the rotor and airframe as scan residuals:
+#: faster to compile and to run in reverse mode (``benchmarks/RESULTS.md``, "Compile
+#: time"). Forward mode and plain evaluation are unchanged.
 _deriv_remat = jax.checkpoint(deriv)
 
 
@@ -157,10 +155,8 @@ def step(p: HelicopterParams, s: jax.Array, c: jax.Array, wind_ned: jax.Array | 
     ``wind_ned`` (3,) ft/s (optional) is held constant over the sample.
 
     The RK4 stages run as one ``lax.scan`` over ``4 * n_substeps`` stage
-    evaluations with a single ``deriv`` in its body: measured here against
-    unrolled substeps (2 substeps, SDRE test flight, loaded 2-core CPU) it
-    compiled in 36 s instead of 57 s and ran in 0.18 s instead of 0.32 s,
-    bit-identical states.
+    evaluations with a single ``deriv`` in its body (faster to compile and to run
+    than unrolled substeps, bit-identical states; ``benchmarks/RESULTS.md``).
     """
     h = p.dt / p.n_substeps
     a = jnp.array([0.0, 0.5, 0.5, 1.0], dtype=s.dtype) * h          # stage offsets
