@@ -695,8 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Fly each controller at many target speeds (one vmapped batch) and report "
                                    "the first failing speed.", **kw)
     _system_arg(s)
-    s.add_argument("--controllers", default="lq,lq-heading,sdre",
-                   help=f"comma list of controllers from {','.join(SWEEP_CONTROLLERS)}")
+    s.add_argument("--controllers", default=None,
+                   help=f"comma list of controllers from {','.join(SWEEP_CONTROLLERS)} (default: those the "
+                        "system offers; helicopter: lq,lq-heading,sdre)")
     s.add_argument("--speeds", default="6:40:2", help="LO:HI:STEP or a comma list, in the system's speed units")
     _out_arg(s, "sweep.json")
     _common(s)
@@ -753,7 +754,10 @@ def _validate(a) -> None:
     if a.cmd == "compare":
         a.controllers = _names(a.controllers, list(system.controllers), "--controllers")
     if a.cmd == "sweep":
-        a.controllers = _names(a.controllers, [c for c in SWEEP_CONTROLLERS if c in system.controllers],
+        if system.speed is None:
+            raise UsageError(f"--system {system.name}: has no target-speed parameter to sweep")
+        offered = [c for c in SWEEP_CONTROLLERS if c in system.controllers]
+        a.controllers = _names(",".join(offered) if a.controllers is None else a.controllers, offered,
                                "--controllers")
         a.speeds = parse_speeds(a.speeds, system)
     if a.cmd == "montecarlo":

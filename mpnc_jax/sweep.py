@@ -101,7 +101,7 @@ def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None):
         cells = []
         for name in names:
             r = next(r for r in rows if r["controller"] == name and r["speed"] == float(v))
-            ok = f"ok (max err {r['max_position_error']:.1f})" if "max_position_error" in r else "ok"
+            ok = f"ok (max err {r['max_position_error']:.3g})" if "max_position_error" in r else "ok"
             cells.append(f"crash @ {r['crash_time_s']:.1f}s ({r['crash_reason']})" if r["crashed"] else ok)
         lines.append(f"| {v:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines), first_fail

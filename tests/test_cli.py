@@ -212,3 +212,12 @@ def test_training_divergence_is_reported_not_silent():
     assert bad["diverged"] and bad["skipped_epochs"] == 1 and bad["nonfinite_costs"] == 1
     assert bad["cost_growth"] == pytest.approx(3e4)
     assert any("skipped" in w for w in bad["warnings"]) and any("grew" in w for w in bad["warnings"])
+
+
+def test_sweep_defaults_follow_the_system(capsys, no_work):
+    assert cli.main(["sweep", "--system", "cartpole"]) == cli.EXIT_USAGE
+    assert "has no target-speed parameter" in capsys.readouterr().err
+    assert cli.main(["sweep", "--system", "quadrotor", "--controllers", "mpnc"]) == cli.EXIT_USAGE
+    assert "unknown name(s) mpnc" in capsys.readouterr().err
+    with pytest.raises(WorkStarted):    # the quadrotor's own feedback laws are the default list
+        cli.main(["sweep", "--system", "quadrotor", "--speeds", "1,2"])
