@@ -525,7 +525,8 @@ def cmd_sweep(a, status: Status) -> int:
     setup_jax(a, status)
     from mpnc_jax.sweep import speed_sweep
 
-    table, first_fail = speed_sweep(a.system_obj, a.controllers, a.speeds, out=out, progress=True, status=status)
+    table, first_fail = speed_sweep(a.system_obj, a.controllers, a.speeds, out=out, progress=True, status=status,
+                                    cache_dir=a.plant_cache)
     print(table)
     units = a.system_obj.speed.units
     for n in a.controllers:
@@ -803,9 +804,14 @@ def main(argv=None) -> int:
     except UsageError as err:
         print(f"{sub}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except (ValueError, RuntimeError) as err:   # e.g. a trim that does not converge, an LQ design that fails
+        print(f"{sub}: error: {err}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
-        print(f"{sub}: interrupted", file=sys.stderr)
-        return 130
+        print(f"{sub}: interrupted (results written so far are kept)", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(130)   # do not wait for compiles still running in worker threads
 
 
 if __name__ == "__main__":

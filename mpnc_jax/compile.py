@@ -128,7 +128,11 @@ _AOT_LOCK = threading.Lock()
 
 def _aot_key(jitted, args) -> tuple:
     leaves, treedef = jax.tree.flatten(args)
-    return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves))
+    # the trace-time settings a program depends on besides its arguments (jax.jit's own cache
+    # keys on these too)
+    context = (bool(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision),
+               str(jax.config.jax_numpy_rank_promotion), jax.default_backend())
+    return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves), context)
 
 
 def is_compiled(jitted, *args) -> bool:

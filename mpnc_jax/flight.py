@@ -311,15 +311,21 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, comp_s)
 
 
+def crash_reason(code: int, reasons=None) -> str | None:
+    """The name of crash ``code`` in ``reasons`` (default :data:`CRASH_REASONS`); None for 0."""
+    reasons = CRASH_REASONS if reasons is None else reasons
+    code = int(code)
+    return (reasons[code] if code < len(reasons) else f"code {code}") if code else None
+
+
 def crash_summary(final: FlightState, dt: float, reasons=None) -> dict:
     """``crashed``, ``crash_code``, ``crash_reason`` (from ``reasons``, default
     :data:`CRASH_REASONS`), ``crash_time_s`` of a finished flight (eager)."""
-    reasons = CRASH_REASONS if reasons is None else reasons
     code = int(final.code)
     return {
         "crashed": code != 0,
         "crash_code": code,
-        "crash_reason": (reasons[code] if code < len(reasons) else f"code {code}") if code else None,
+        "crash_reason": crash_reason(code, reasons),
         "crash_time_s": float(final.crash_step) * dt if code else None,
     }
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
-from mpnc_jax.flight import FlightSpec, fly, fly_scan, metrics
+from mpnc_jax.flight import FlightSpec, crash_reason, fly, fly_scan, metrics
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.progress import Progress
 from mpnc_jax.sharding import batch_map
@@ -227,7 +227,7 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
             v = cat[m][i]
             r[m] = int(v) if m in INT_METRICS else float(v)
         r["crashed"] = code != 0
-        r["crash_reason"] = (reasons[code] if code < len(reasons) else f"code {code}") if code else None
+        r["crash_reason"] = crash_reason(code, reasons)
         r["crash_time_s"] = r["crash_step"] * dt if code else None
         for k, v in cat["info"].items():
             r[k] = float(v[i])
@@ -287,9 +287,10 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     rows = [r for res in results.values() for r in res.rows]
     files = []
     p = os.path.join(out_dir, "montecarlo.json")
-    with open(p, "w") as fh:
+    with open(p + ".tmp", "w") as fh:   # atomic: a kill mid-write keeps the previous file
         json.dump({"meta": meta or {}, "summary": {w: r.summary for w, r in results.items()},
                    "wall_seconds": {w: r.wall_seconds for w, r in results.items()}, "rows": rows}, fh, indent=2)
+    os.replace(p + ".tmp", p)
     files.append(p)
     p = os.path.join(out_dir, "montecarlo.csv")
     with open(p, "w", newline="") as fh:
@@ -298,18 +299,17 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
         w.writerows(rows)
     files.append(p)
     try:
-        files += _write_plots(out_dir, results, waypoints)
+        _write_plots(out_dir, results, waypoints, files)
     except Exception as err:  # noqa: BLE001 - plots must never cost the computed results
         print(f"mpnc_jax.montecarlo: warning: plots not written: {type(err).__name__}: {err}", file=sys.stderr)
     return files
 
 
-def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
+def _write_plots(out_dir: str, results: dict, waypoints, files: list) -> None:
+    """Write the plots, appending each file to ``files`` as it is written."""
     import os
 
     from matplotlib.figure import Figure
-
-    files = []
 
     def subplots(figsize):
         fig = Figure(figsize=figsize)
@@ -345,6 +345,9 @@ def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
     fp = os.path.join(out_dir, "mc_crash_rate.png")
     fig.savefig(fp, dpi=110)
     files.append(fp)
+    paths = [res.paths for res in results.values() if res.paths is not None]
+    if not paths or paths[0].shape[-1] < 2:
+        return   # no planar position to draw
     fig, ax = subplots(figsize=(6, 6))
     for i, (wl, res) in enumerate(results.items()):
         for j, path in enumerate(res.paths[:200] if res.paths is not None else []):
@@ -360,4 +363,4 @@ def _write_plots(out_dir: str, results: dict, waypoints) -> list[str]:
     fp = os.path.join(out_dir, "mc_paths.png")
     fig.savefig(fp, dpi=110)
     files.append(fp)
-    return files
+

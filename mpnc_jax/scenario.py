@@ -18,7 +18,7 @@ settings): the network's output scale is half the span of the control box; the
 delta-bar-delta rates follow the cost's curvature in the controls,
 
     learning_rate = DBD_GAIN / (N * mean_i(R_ii * u_scale_i^2)),  kappa = learning_rate / 10,
-    max_rate = 50 * learning_rate,
+    min_rate = learning_rate / 100,  max_rate = 50 * learning_rate,
 
 with ``N`` the horizon and ``DBD_GAIN = 1.6125e-3`` chosen so that the helicopter's
 measured rate (2e-6 at its default weights, horizon 25) is reproduced. A plant
@@ -136,7 +136,7 @@ def default_optimizer(model, weights: CostWeights, horizon: int, u_scale=None) -
         raise ValueError(f"default_optimizer: R and the control span give a non-positive curvature {curv}")
     lr = DBD_GAIN / (int(horizon) * curv)
     return Optimizer("delta_bar_delta", {"learning_rate": lr, "kappa": lr / 10.0, "phi": 0.2, "theta": 0.7,
-                                         "max_rate": 50.0 * lr})
+                                         "min_rate": lr / 100.0, "max_rate": 50.0 * lr})
 
 
 def mpnc_defaults() -> dict:

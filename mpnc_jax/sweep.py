@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.compile import jit
-from mpnc_jax.flight import FlightSpec, fly_scan, metrics
+from mpnc_jax.flight import FlightSpec, crash_reason, fly_scan, metrics
 from mpnc_jax.progress import Progress
 from mpnc_jax.systems.envelope import CRASH_REASONS
 
@@ -49,12 +49,13 @@ def batched_flights(scenarios, controller) -> tuple:
     return jit(jax.vmap(one))(tasks, s0s)
 
 
-def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None):
+def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None, cache_dir=None):
     """Sweep controllers ``names`` of ``system`` (a :class:`mpnc_jax.registry.System`) over
     ``speeds``. Returns (markdown table, first failure per name).
 
     With ``out``, ``sweep.json`` is rewritten after every controller, so a later
-    failure keeps the finished rows. ``status``: optional callable told one line per phase.
+    failure keeps the finished rows. ``status``: optional callable told one line per phase;
+    ``cache_dir``: the systems' set-up cache (:meth:`mpnc_jax.registry.System.build`).
     """
     from mpnc_jax.scenario import make_controller
 
@@ -64,8 +65,8 @@ def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None):
         raise ValueError(f"speed_sweep: controllers must be a non-empty list of feedback laws of {system.name} "
                          f"({', '.join(c for c in system.controllers if c != 'mpnc')}), got {list(names)}")
     say = status or (lambda _msg: None)
-    scenarios = [system.build(float(speeds[0]), status=status)]
-    scenarios += [system.build(float(v)) for v in speeds[1:]]
+    scenarios = [system.build(float(speeds[0]), status=status, cache_dir=cache_dir)]
+    scenarios += [system.build(float(v), cache_dir=cache_dir) for v in speeds[1:]]
     sc0 = scenarios[0]
     reasons = getattr(sc0.monitor, "reasons", CRASH_REASONS)
     units = system.speed.units
@@ -84,7 +85,7 @@ def speed_sweep(system, names, speeds, *, out=None, progress=True, status=None):
         for i, v in enumerate(speeds):
             code = int(codes[i])
             row = {"controller": name, "speed": float(v), "speed_units": units, "crashed": bool(code),
-                   "crash_reason": reasons[code] if code else None,
+                   "crash_reason": crash_reason(code, reasons),
                    "crash_time_s": float(steps[i] * sc0.model.dt) if code else None,
                    "batch_wall_seconds": wall}
             if "max_position_error" in m:

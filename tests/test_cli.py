@@ -221,3 +221,30 @@ def test_sweep_defaults_follow_the_system(capsys, no_work):
     assert "unknown name(s) mpnc" in capsys.readouterr().err
     with pytest.raises(WorkStarted):    # the quadrotor's own feedback laws are the default list
         cli.main(["sweep", "--system", "quadrotor", "--speeds", "1,2"])
+
+
+def test_a_failure_while_running_is_one_line_and_exit_1(capsys):
+    from mpnc_jax import registry
+
+    def broken(status=None):
+        raise ValueError("LQ design failed: (Phi, Gamma) at x_design is not stabilizable")
+    registry.register(registry.System(name="broken-test", description="fails in set-up", scenario=broken))
+    assert cli.main(["fly", "--system", "broken-test", "--controller", "sdre", "--no-cache", "--quiet"]) == cli.EXIT_FAILED
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["mpnc fly: error: LQ design failed: (Phi, Gamma) at x_design is not stabilizable"]
+
+
+def test_montecarlo_outputs_for_a_plant_with_a_one_dimensional_position(tmp_path):
+    import mpnc_jax
+    from mpnc_jax import registry
+    from mpnc_jax.montecarlo import run_montecarlo, write_outputs
+    from mpnc_jax.scenario import make_controller
+
+    mpnc_jax.enable_x64()
+    sc = registry.get("cartpole").build()
+    res = run_montecarlo(sc, make_controller("sdre", sc), 2, n_steps=20)
+    files = write_outputs(str(tmp_path), {"none": res}, {"system": "cartpole"})
+    names = {os.path.basename(f) for f in files}
+    assert {"montecarlo.json", "montecarlo.csv", "mc_cost_hist.png", "mc_crash_rate.png"} <= names
+    assert "mc_paths.png" not in names                 # no planar position: no north-east plot
+    assert json.loads((tmp_path / "montecarlo.json").read_text())["meta"]["system"] == "cartpole"

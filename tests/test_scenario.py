@@ -109,3 +109,16 @@ def test_registry_resolves_names_entry_points_and_module_attributes():
     registry.register(mine)
     assert registry.get("di-test") is mine and "di-test" in registry.names()
     assert mine.build().name == "di"
+
+
+def test_default_rates_stay_inside_their_bounds_for_a_wide_control_box():
+    # a box of +-100 with a 0.05 tolerance: the designed rate is far below delta-bar-delta's
+    # library min_rate (1e-8); the bounds must follow the designed rate, not clip or reject it
+    class WideBox:
+        u_min, u_max = np.full(1, -100.0), np.full(1, 100.0)
+    w = CostWeights.bryson([1.0, 1.0], [0.05])
+    opt = default_optimizer(WideBox, w, 25)
+    hp = opt.hyperparams
+    assert hp["min_rate"] <= hp["learning_rate"] <= hp["max_rate"] and hp["learning_rate"] < 1e-8
+    state = opt.build().init({"w": jnp.zeros(3)})
+    np.testing.assert_allclose(np.asarray(state[0].rates["w"]), hp["learning_rate"], rtol=1e-12)

@@ -113,7 +113,9 @@ def _plant_key(params: HelicopterParams, altitude_ft: float) -> str:
     for leaf in jax.tree.leaves(params):
         h.update(np.asarray(leaf).tobytes())
     here = Path(__file__).resolve().parent
-    for f in sorted(here.glob("*.py")) + [here.parent.parent / "linalg" / "solve.py"]:
+    pkg = here.parent.parent
+    for f in sorted(here.glob("*.py")) + [pkg / "systems" / "rotations.py", pkg / "linalg" / "solve.py",
+                                          pkg / "linalg" / "options.py"]:
         h.update(f.read_bytes())
     return h.hexdigest()[:32]
 
@@ -142,8 +144,8 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
                 if status is not None:
                     status(f"hover trim and linearization from the cache ({path})")
                 return plant
-            except (OSError, KeyError, ValueError):
-                pass   # unreadable entry: compute it again and overwrite
+            except Exception:  # noqa: BLE001 - any unreadable entry (truncated zip, ...): trim again, overwrite
+                pass
     tr = trim(params, 0.0, altitude_ft, status=status)
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")

@@ -22,7 +22,7 @@ from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.scenario import CONTROLLERS as GENERIC_CONTROLLERS
 from mpnc_jax.scenario import Scenario, build_scenario, flight_spec, make_controller, mpnc_controller  # noqa: F401
-from mpnc_jax.systems.helicopter.path import PathTask, n_samples, paper_max_speed, paper_path, paper_path_length
+from mpnc_jax.systems.helicopter.path import PathTask, n_samples, paper_path
 from mpnc_jax.systems.helicopter.plant import HelicopterCrashMonitor, HelicopterPlant, hover_plant
 
 CONTROLLERS = GENERIC_CONTROLLERS
@@ -43,12 +43,11 @@ _PLANT_CACHE: dict = {}
 
 
 def check_speed(speed: float) -> float:
-    """Validate a test-path target speed: finite, in ``(0, paper_max_speed()]`` ft/s."""
-    vmax = paper_max_speed()
-    if not (isinstance(speed, (int, float, np.floating, np.integer)) and math.isfinite(speed) and 0 < speed <= vmax):
-        raise ValueError(f"speed must lie in (0, {vmax:.1f}] ft/s: the test path's speed profile "
-                         f"(4 ft/s^2 ramps over {paper_path_length():.0f} ft) peaks at {vmax:.1f} ft/s; got {speed}")
-    return float(speed)
+    """Validate a test-path target speed: finite, in ``(0, paper_max_speed()]`` ft/s
+    (the helicopter system's :class:`~mpnc_jax.registry.SpeedRange`)."""
+    from mpnc_jax.systems.helicopter.app import SYSTEM
+
+    return SYSTEM.speed.check(speed)
 
 
 @jax.jit
