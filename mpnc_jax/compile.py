@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "is_compiled", "jit"]
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit"]
 
 _log = logging.getLogger("mpnc_jax")
 
@@ -133,6 +133,13 @@ def _aot_key(jitted, args) -> tuple:
     context = (bool(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision),
                str(jax.config.jax_numpy_rank_promotion), jax.default_backend())
     return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves), context)
+
+
+def clear_cache() -> None:
+    """Drop every executable :func:`aot` keeps (long-running processes; each compiled CPU
+    program holds memory maps until it is freed)."""
+    with _AOT_LOCK:
+        _AOT_CACHE.clear()
 
 
 def is_compiled(jitted, *args) -> bool:

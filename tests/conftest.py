@@ -12,6 +12,26 @@ import pytest
 
 os.environ["MPNC_CACHE_DIR"] = "off"
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Free every compiled program after each test module.
+
+    Each XLA:CPU executable keeps its JIT code in memory maps; the whole suite compiles
+    thousands of programs, and one process holding all of them ran past the kernel's
+    ``vm.max_map_count`` (65530 here: the Riccati parity file alone reaches 13,500 maps),
+    after which LLVM's next mmap fails and the compile segfaults (seen twice in
+    ``test_riccati_parity`` late in a full run). Modules share nothing compiled anyway.
+    """
+    yield
+    import gc
+
+    from mpnc_jax import compile as mcompile
+
+    mcompile.clear_cache()
+    jax.clear_caches()
+    gc.collect()
+
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
