@@ -86,7 +86,7 @@ def _distributed(a, quick, out, argv):
         raise SystemExit(distributed.launch_local(
             ds.local_processes, child, label="python -m benchmarks grid", process_timeout=ds.process_timeout,
             keeps=f"finished rows are kept in {out}/grid.jsonl (a rerun resumes)"))
-    distributed.initialize(ds)
+    distributed.initialize(ds, label="python -m benchmarks grid")
     return distributed.process_index(), distributed.process_count()
 
 

@@ -548,7 +548,7 @@ def cmd_montecarlo(a, status: Status) -> int:
         return distributed.launch_local(a.dist.local_processes, child, label="mpnc montecarlo",
                                         process_timeout=a.dist.process_timeout,
                                         keeps=f"wind levels already finished are kept in {out}")
-    if distributed.initialize(a.dist):
+    if distributed.initialize(a.dist, label="mpnc montecarlo", code=EXIT_FAILED):
         status(f"process {distributed.process_index()} of {distributed.process_count()} "
                f"(jax.distributed, {len(__import__('jax').local_devices())} local devices)")
     lead = distributed.process_index() == 0   # only process 0 prints results and writes files

@@ -130,10 +130,16 @@ def wants_distributed(s: Settings) -> bool:
     return s.coordinator is not None or launcher_detected() is not None
 
 
-def initialize(s: Settings) -> bool:
+def initialize(s: Settings, label: str = "mpnc", code: int = 1) -> bool:
     """Join the job (``jax.distributed.initialize``) when ``s`` asks for one; True if it did.
 
     Call before any JAX computation (the CPU backend must start with gloo collectives).
+    A watchdog thread then checks every other process's heartbeat while this one
+    computes: one that has not beaten for ``s.process_timeout`` seconds (and did not
+    finish normally) makes this process leave at once with a one-line error naming it
+    (``label: error: process i: process j of n sent no heartbeat ...``, exit ``code``),
+    well before JAX's own coordination heartbeat (``2 * process_timeout + 10`` s) would
+    abort it with a C++ stack trace.
     """
     if not wants_distributed(s):
         start_heartbeat()
@@ -156,6 +162,7 @@ def initialize(s: Settings) -> bool:
     global _TIMEOUT
     _TIMEOUT = float(s.process_timeout)
     start_heartbeat(kv=True)
+    _start_watchdog(label, code)
     return True
 
 
@@ -285,6 +292,52 @@ def start_heartbeat(kv: bool = False) -> None:
             time.sleep(_HEARTBEAT_EVERY)
 
     threading.Thread(target=beat, name="mpnc-heartbeat", daemon=True).start()
+
+
+def _start_watchdog(label: str, code: int) -> None:
+    """Watch the other processes' heartbeat counters from a daemon thread (see :func:`initialize`).
+
+    A process that returns normally marks itself done (``mpnc_jax/done/<id>``, at exit) so
+    that the others do not take its silence afterwards for a death.
+    """
+    import atexit
+
+    c, me, n = _client(), process_index(), process_count()
+    atexit.register(_mark_done, c, me)   # runs before JAX's own shutdown (registered earlier)
+    timeout = _TIMEOUT
+
+    def watch():
+        seen = {q: (_alive_count(c, q), time.monotonic()) for q in range(n) if q != me}
+        while seen:
+            time.sleep(_HEARTBEAT_EVERY)
+            for q in list(seen):
+                if _is_done(c, q):
+                    del seen[q]
+                    continue
+                count, since = seen[q]
+                now_count, now = _alive_count(c, q), time.monotonic()
+                if now_count != count:
+                    seen[q] = (now_count, now)
+                elif now - since > timeout and not _is_done(c, q):
+                    fail(label, ProcessFailure(
+                        f"process {q} of {n} sent no heartbeat for {now - since:.0f} s (dead or hung; "
+                        f"--process-timeout {timeout:g}) while process {me} was still working"), code)
+
+    threading.Thread(target=watch, name="mpnc-watchdog", daemon=True).start()
+
+
+def _mark_done(c, me: int) -> None:
+    try:
+        c.key_value_set(f"mpnc_jax/done/{me}", "1")
+    except Exception:  # noqa: BLE001 - the service is gone
+        pass
+
+
+def _is_done(c, q: int) -> bool:
+    try:
+        return c.key_value_try_get(f"mpnc_jax/done/{q}") == "1"
+    except Exception:  # noqa: BLE001 - not set
+        return False
 
 
 # --- local launcher (supervisor side) ------------------------------------------------------
