@@ -263,6 +263,52 @@ def _prepare(name, sc, mpnc_opts):
     return flight_spec(sc, ctrl), jax.random.PRNGKey(int(mpnc_opts.get("seed", 0))), not ctrl.plans
 
 
+def _import_in_background(module: str) -> None:
+    """Import ``module`` from a daemon thread (an import error surfaces later, where it is used)."""
+    import importlib
+    import threading
+
+    def load():
+        try:
+            importlib.import_module(module)
+        except Exception:  # noqa: BLE001 - the foreground import reports it
+            pass
+
+    threading.Thread(target=load, name=f"import {module}", daemon=True).start()
+
+
+def _compile_all(prepared: dict, s0) -> dict:
+    """Start compiling every prepared flight; ``{name: future of compile seconds}``.
+
+    Tracing and lowering hold the GIL, XLA's compiles do not: the flights whose
+    controllers plan (the expensive programs, e.g. MPNC's training) are traced first,
+    and each next flight starts tracing only once the one before it is lowered, so
+    the tracings do not interleave (which delays the costliest program for all) while
+    the XLA compiles still overlap.
+    """
+    import concurrent.futures
+    import threading
+
+    from mpnc_jax.flight import compile_flight
+
+    order = sorted(prepared, key=lambda n: not prepared[n][0].controller.plans)
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(order))
+    futures, gate = {}, None
+    for n in order:
+        spec, key, jit_whole = prepared[n]
+        lowered = threading.Event()
+
+        def job(spec=spec, key=key, jit_whole=jit_whole, before=gate, lowered=lowered):
+            if before is not None:
+                before.wait()
+            return compile_flight(spec, s0, key, jit_whole=jit_whole, on_lowered=lowered.set)
+
+        futures[n] = pool.submit(job)
+        gate = lowered
+    pool.shutdown(wait=False)
+    return futures
+
+
 def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepared=None, compiling=None):
     """Fly one controller and write its results. ``prepared``: a :func:`_prepare` result;
     ``compiling``: a future of its compile (:func:`mpnc_jax.flight.compile_flight`), waited for."""
@@ -452,25 +498,27 @@ def cmd_compare(a, status: Status) -> int:
 
     import concurrent.futures
 
-    from mpnc_jax.flight import compile_flight
-
     sc = _scenario(a, status)
     opts = _mpnc_options(a)
     prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
     status(f"compiling the programs of {', '.join(a.controllers)} concurrently")
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=len(a.controllers))
-    compiling = {n: pool.submit(compile_flight, p[0], sc.s0, p[1], jit_whole=p[2]) for n, p in prepared.items()}
-    pool.shutdown(wait=False)
-    rows, results = [], {}
-    for n in a.controllers:
-        res, m = _fly_one(n, sc, out, opts, status, prepared=prepared[n], compiling=compiling[n])
-        rows.append(m)
+    compiling = _compile_all(prepared, sc.s0)
+    if out:   # matplotlib's import (~0.3 s) overlaps the flights instead of following them
+        _import_in_background("mpnc_jax.plots")
+    rows, results = {}, {}
+    waiting = {fut: n for n, fut in compiling.items()}
+    for fut in concurrent.futures.as_completed(waiting):   # fly each as soon as it is compiled
+        n = waiting[fut]
+        res, m = _fly_one(n, sc, out, opts, status, prepared=prepared[n], compiling=fut)
+        rows[n] = m
         results[n] = res
         if out:   # the side-by-side file grows with every finished flight
-            _write_json(os.path.join(out, "compare.json"), rows)
+            _write_json(os.path.join(out, "compare.json"), [rows[c] for c in a.controllers if c in rows])
         err = (f", rms position error {m['rms_position_error']:.2f} {m['position_units']}"
                if "rms_position_error" in m else "")
         print(f"  {n}: cost {m['cost']:.1f}, crashed {m['crashed']}{err}, {m['wall_seconds']:.1f} s", file=sys.stderr)
+    rows = [rows[n] for n in a.controllers]
+    results = {n: results[n] for n in a.controllers}
     sp = f" at {a.speed:g} {a.system_obj.speed.units}" if a.speed is not None else ""
     print(f"{a.system_obj.name}: {a.system_obj.description}\nTask{sp}, {sc.n_steps} samples of {sc.plant.dt} s\n")
     print(_summary_table(rows))

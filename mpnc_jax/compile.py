@@ -148,22 +148,30 @@ def is_compiled(jitted, *args) -> bool:
         return _aot_key(jitted, args) in _AOT_CACHE
 
 
-def aot(jitted, *args) -> tuple[Any, float]:
+def aot(jitted, *args, on_lowered: Callable[[], None] | None = None) -> tuple[Any, float]:
     """Compile ``jitted`` for ``args`` ahead of time; return ``(executable, compile_seconds)``.
 
     The executable is kept per (function, argument tree structure, shapes and
     dtypes): a second call with arguments of the same structure returns it with
     ``compile_seconds = 0.0``. Call the executable with arguments of exactly that
     structure (``executable(*args)``). Thread-safe; compiles of different programs
-    may run concurrently (XLA compiles without the GIL).
+    may run concurrently (XLA compiles without the GIL). ``on_lowered``: called
+    (no arguments) once the program is traced and lowered, i.e. when this call
+    stops needing the GIL (at once on a cache hit): a driver can then start
+    tracing the next program while XLA compiles this one.
     """
     key = _aot_key(jitted, args)
     with _AOT_LOCK:
         hit = _AOT_CACHE.get(key)
     if hit is not None:
+        if on_lowered is not None:
+            on_lowered()
         return hit[1], 0.0
     t0 = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
+    lowered = jitted.lower(*args)
+    if on_lowered is not None:
+        on_lowered()
+    compiled = lowered.compile()
     seconds = time.perf_counter() - t0
     with _AOT_LOCK:
         # keep ``jitted`` alive with its executable so that id() cannot be reused

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -209,7 +210,7 @@ advance_jit = jit(advance_chunk)
 fly_scan_jit = jit(fly_scan)
 
 
-def _compile_chunk_programs(spec: FlightSpec, fs: FlightState) -> tuple[Any, Any, float]:
+def _compile_chunk_programs(spec: FlightSpec, fs: FlightState, on_lowered=None) -> tuple[Any, Any, float]:
     """Compile the plan and advance programs ahead of time, concurrently; nothing runs.
 
     Each program is traced under the GIL, but XLA compiles without it, so the two
@@ -219,28 +220,51 @@ def _compile_chunk_programs(spec: FlightSpec, fs: FlightState) -> tuple[Any, Any
     """
     j0 = jnp.int32(0)
     t0 = time.perf_counter()
+    pending, lock = [2], threading.Lock()
+
+    def lowered():   # both programs lowered: tell the caller once
+        with lock:
+            pending[0] -= 1
+            last = pending[0] == 0
+        if last and on_lowered is not None:
+            on_lowered()
+
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [pool.submit(aot, f, spec, fs, j0) for f in (plan_jit, advance_jit)]
+        futures = [pool.submit(aot, f, spec, fs, j0, on_lowered=lowered) for f in (plan_jit, advance_jit)]
         (plan_c, s_plan), (adv_c, s_adv) = (fut.result() for fut in futures)  # re-raises a compile error
     return plan_c, adv_c, (time.perf_counter() - t0) if (s_plan or s_adv) else 0.0
 
 
-def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool) -> float:
+def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool, on_lowered=None) -> float:
     """Compile, ahead of :func:`fly`, every program ``fly(spec, s0, key, jit_whole=...)`` runs.
 
     Returns the compile wall seconds (0 when already compiled in this process). Safe to
     call from a worker thread, e.g. to compile one controller's programs while another
-    flies; the later :func:`fly` then reports ``compile_seconds`` 0.
+    flies; the later :func:`fly` then reports ``compile_seconds`` 0. ``on_lowered``
+    (optional, no arguments) is called once every program is traced and lowered (only
+    XLA's compiles, which do not hold the GIL, remain): a driver compiling several
+    flights can start tracing the next one then instead of interleaving the tracings.
+    A failure before that point also calls it (the caller must never wait forever).
     """
-    s0 = check_initial_state(spec, s0)
-    key = jax.random.PRNGKey(0) if key is None else key
-    t0 = time.perf_counter()
-    if jit_whole:
-        _, seconds = aot(fly_scan_jit, spec, s0, key)
-        return seconds
-    init_c, comp_init = aot(init_jit, spec, s0, key)
-    fs = init_c(spec, s0, key)
-    _, _, comp_chunks = _compile_chunk_programs(spec, fs)
+    done = [False]
+
+    def lowered():
+        if not done[0] and on_lowered is not None:
+            done[0] = True
+            on_lowered()
+
+    try:
+        s0 = check_initial_state(spec, s0)
+        key = jax.random.PRNGKey(0) if key is None else key
+        t0 = time.perf_counter()
+        if jit_whole:
+            _, seconds = aot(fly_scan_jit, spec, s0, key, on_lowered=lowered)
+            return seconds
+        init_c, comp_init = aot(init_jit, spec, s0, key)
+        fs = init_c(spec, s0, key)
+        _, _, comp_chunks = _compile_chunk_programs(spec, fs, on_lowered=lowered)
+    finally:
+        lowered()
     return (time.perf_counter() - t0) if (comp_init or comp_chunks) else 0.0
 
 

@@ -92,3 +92,27 @@ def test_fly_runs_each_program_once_and_times_the_compile_apart(jit_whole):
     assert _COUNTS == {"plan": 3, "act": 12}
     assert res2.compile_seconds == 0.0          # same shapes: nothing compiled again
     np.testing.assert_array_equal(np.asarray(res.records.s), np.asarray(res2.records.s))
+
+
+@pytest.mark.parametrize("jit_whole", [True, False])
+def test_compile_flight_tells_when_lowered_once_before_compiling_and_also_on_failure(jit_whole):
+    """The CLI traces its flights one after another on this signal: it must come once, after every
+    program is lowered and before XLA's compile finishes, and also when compiling fails early."""
+    from mpnc_jax.flight import compile_flight
+
+    plant = DoubleIntegrator(a=jnp.asarray(0.0))
+    ctrl = CountingLQ(K=jnp.array([[1.0, 1.5]]), update_every=4, tag=10 + int(jit_whole))
+    w = CostWeights.create(jnp.eye(2), jnp.eye(1), jnp.eye(1))
+    spec = FlightSpec(truth=plant, model=plant, controller=ctrl, task=SetpointTask(jnp.zeros(2)), weights=w,
+                      monitor=CrashMonitor(max_error=1e3), n_steps=10)
+    calls = []
+    seconds = compile_flight(spec, jnp.array([1.0, 0.0]), jit_whole=jit_whole, on_lowered=lambda: calls.append(1))
+    assert calls == [1] and seconds > 0.0
+    calls.clear()
+    assert compile_flight(spec, jnp.array([1.0, 0.0]), jit_whole=jit_whole,
+                          on_lowered=lambda: calls.append(1)) == 0.0   # compiled already: told at once
+    assert calls == [1]
+    calls.clear()
+    with pytest.raises(ValueError, match="s0 must have shape"):
+        compile_flight(spec, jnp.ones(3), jit_whole=jit_whole, on_lowered=lambda: calls.append(1))
+    assert calls == [1]
