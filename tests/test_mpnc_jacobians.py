@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from fd import check_directional
 import pytest
 import scipy.linalg
 from jax.flatten_util import ravel_pytree
@@ -183,14 +184,8 @@ def test_exact_gradient_matches_central_differences(setup):
     def f(w):   # the same compiled program; only its cost output is used
         return _value_and_grad(plant, task, policy, unravel(w), S0, 5, cfg, Exact().first, _empty())[0][0]
 
-    rng = np.random.default_rng(1)
-    h = 1e-6
-    for _ in range(4):
-        v = rng.normal(size=flat.shape)
-        v /= np.linalg.norm(v)
-        fd = (f(flat + h * v) - f(flat - h * v)) / (2 * h)
-        # FD truncation ~h^2 * J''' and round-off ~1e-16 J / h: both far below 1e-6 relative.
-        np.testing.assert_allclose(float(g @ v), float(fd), rtol=1e-6, atol=1e-8)
+    # FD truncation ~h^2 * J''' and round-off ~1e-16 J / h: both far below 1e-6 relative.
+    check_directional(f, flat, g, n_dirs=4, rtol=1e-6, atol=1e-8)
     assert np.isfinite(float(J)) and float(aux.terminal) > 0
 
 

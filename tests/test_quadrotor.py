@@ -13,6 +13,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from fd import check_directional
 import pytest
 import scipy.linalg as sl
 from jax.flatten_util import ravel_pytree
@@ -392,13 +393,7 @@ def test_mpnc_exact_gradient_matches_central_differences(sc, lv):
     def f(w):
         return float(_vg(pl, task, policy, unravel(w), s0, 40, sc.weights, sdre, cfg, Exact().first, empty)[0][0])
 
-    rng = np.random.default_rng(1)
-    h = 1e-6
-    for _ in range(3):
-        v = rng.normal(size=flat.shape)
-        v /= np.linalg.norm(v)
-        fd = (f(flat + h * v) - f(flat - h * v)) / (2 * h)
-        np.testing.assert_allclose(float(g @ v), fd, rtol=1e-6, atol=1e-9 * np.linalg.norm(np.asarray(g)))
+    check_directional(f, flat, g, n_dirs=3, rtol=1e-6, atol=1e-9 * np.linalg.norm(np.asarray(g)))
 
 
 @pytest.mark.parametrize("strategy", [FrozenPhi(), FrozenPhiK(), ReuseOverlap()], ids=["L2", "L3", "L4"])
