@@ -608,13 +608,30 @@ def cmd_montecarlo(a, status: Status) -> int:
         distributed.fail("mpnc montecarlo", err, EXIT_FAILED)
 
 
+def _user_sources(system) -> list[str]:
+    """Source files of a system registered from outside mpnc_jax (part of a resume key)."""
+    import inspect
+
+    try:
+        f = inspect.getsourcefile(system.scenario)
+    except TypeError:
+        return []
+    from pathlib import Path
+
+    import mpnc_jax
+
+    if not f or Path(f).resolve().is_relative_to(Path(mpnc_jax.__file__).resolve().parent):
+        return []
+    return [f]
+
+
 def _montecarlo(a, status: Status, out, lead: bool) -> int:
     system = a.system_obj
     if lead and a.wind == ["none"] and a.uncertainty == 0.0:
         print(f"mpnc montecarlo: note: no wind and no uncertainty: all {a.n} flights are identical "
               "(give --wind and/or --uncertainty for a spread)", file=sys.stderr)
     setup_jax(a, status)
-    from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc, write_outputs
+    from mpnc_jax.montecarlo import ChunkStore, run_montecarlo, settings_key, train_frozen_mpnc, write_outputs
     from mpnc_jax.scenario import make_controller
 
     sc = _scenario(a, status)
@@ -635,10 +652,19 @@ def _montecarlo(a, status: Status, out, lead: bool) -> int:
             "uncertainty": a.uncertainty, "seed": a.seed, "chunk": a.chunk, "steps": a.steps or sc.n_steps,
             "speed": a.speed, "mpnc": opts if a.controller.startswith("mpnc") else None}
     results, files = {}, []
+    import jax
+
+    chunk_eff = a.chunk if a.chunk is not None else -(-a.n // jax.process_count())
+    extra = _user_sources(system)
     for w in a.wind:
-        status(f"flying {a.n} flights, wind {w}, uncertainty {a.uncertainty:g}")
+        settings = {k: v for k, v in meta.items() if k not in ("processes", "wind", "chunk")}
+        store = ChunkStore(os.path.join(out, "chunks"),
+                           settings_key({**settings, "wind": w, "chunk": chunk_eff}, *extra))
+        status(f"flying {a.n} flights, wind {w}, uncertainty {a.uncertainty:g} (finished chunks kept in {store.dir})")
         res = run_montecarlo(sc, ctrl, a.n, perts[w], a.seed, a.chunk, n_steps=a.steps, progress=lead,
-                             label=f"montecarlo {a.controller} {w}")
+                             label=f"montecarlo {a.controller} {w}", store=store)
+        if res.resumed_chunks:
+            status(f"wind {w}: {res.resumed_chunks} of {-(-a.n // chunk_eff)} chunks resumed from {store.dir}")
         results[w] = res
         if not lead:
             continue

@@ -18,7 +18,10 @@ trained once on the nominal flight (:func:`train_frozen_mpnc`).
 
 Batches run in chunks of ``chunk`` flights (one compiled program, a Python loop
 over chunks: bounded memory), each chunk sharded over the mesh's devices
-(:mod:`mpnc_jax.sharding`).
+(:mod:`mpnc_jax.sharding`). With a :class:`ChunkStore` every finished chunk is on
+disk at once and a rerun with the same settings flies only the chunks not there
+(a killed run, or a lost process of a multi-process one, loses at most the chunks
+in flight).
 """
 from __future__ import annotations
 
@@ -138,7 +141,68 @@ class MonteCarloResult(NamedTuple):
     rows: list  # per flight: dict of metrics, crash reason, perturbation info
     paths: np.ndarray | None  # (n, T', P) task positions every path_every samples (NaN after a crash)
     summary: dict
-    wall_seconds: float
+    wall_seconds: float  # flying the chunks this call flew (resumed ones cost nothing)
+    resumed_chunks: int = 0  # chunks read back from a ChunkStore instead of flown
+
+
+class ChunkStore:
+    """Finished Monte-Carlo chunks on disk, one file per chunk, under ``directory/key``.
+
+    ``key`` must name everything a chunk's rows depend on (the caller's settings and
+    the code that computes them, see :func:`settings_key`); chunk ``c`` of a store holds
+    flights ``c * chunk .. (c + 1) * chunk - 1``. Writes are atomic (a file is
+    complete or absent); an unreadable file counts as absent and is flown again.
+    """
+
+    def __init__(self, directory, key: str):
+        import os
+
+        self.dir = os.path.join(os.fspath(directory), key)
+        os.makedirs(self.dir, exist_ok=True)
+
+    def _path(self, c: int) -> str:
+        import os
+
+        return os.path.join(self.dir, f"chunk-{int(c):06d}.pkl")
+
+    def get(self, c: int):
+        """Chunk ``c``'s outputs (dict of numpy arrays) or None."""
+        import pickle
+
+        try:
+            with open(self._path(c), "rb") as fh:
+                return pickle.load(fh)
+        except Exception:  # noqa: BLE001 - absent, partial or from another version: fly it again
+            return None
+
+    def put(self, c: int, out) -> None:
+        import os
+        import pickle
+
+        p = self._path(c)
+        tmp = f"{p}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as fh:
+            pickle.dump(jax.tree.map(np.asarray, out), fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, p)
+
+
+def settings_key(settings: dict, *extra_sources) -> str:
+    """A 24-hex key of ``settings`` (JSON-able), the JAX and mpnc_jax versions and the
+    source of every mpnc_jax module (plus ``extra_sources``: paths of a user's plant
+    modules), so that chunks computed by other code are never resumed."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    import mpnc_jax
+
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=repr).encode())
+    h.update(f"{mpnc_jax.__version__} {jax.__version__} {bool(jax.config.jax_enable_x64)}".encode())
+    root = Path(mpnc_jax.__file__).resolve().parent
+    for f in sorted(root.rglob("*.py")) + [Path(x) for x in extra_sources]:
+        h.update(str(f.relative_to(root) if f.is_relative_to(root) else f.name).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:24]
 
 
 def summary_stats(rows: list) -> dict:
@@ -162,7 +226,8 @@ def summary_stats(rows: list) -> dict:
 
 def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = None, seed: int = 0,
                    chunk: int | None = None, mesh=None, *, n_steps: int | None = None, progress: bool = False,
-                   path_every: int = 5, label: str = "montecarlo") -> MonteCarloResult:
+                   path_every: int = 5, label: str = "montecarlo", store: ChunkStore | None = None
+                   ) -> MonteCarloResult:
     """Fly ``n`` perturbed flights of ``controller`` on scenario ``sc``; per-flight metrics.
 
     Args:
@@ -179,6 +244,9 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         the processes, each flying on its local devices, and every process returns all
         rows: :mod:`mpnc_jax.distributed`; default chunk there ``ceil(n / processes)``).
       n_steps: samples per flight (default: the scenario's).
+      store: optional :class:`ChunkStore` (its key must include ``n``, ``chunk`` and
+        everything else the rows depend on): chunks found there are not flown again,
+        each chunk flown is written there at once.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
         raise ValueError(f"n must be a positive integer, got {n!r}")
@@ -203,13 +271,24 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         M = int(chunk)
     bar = Progress(-(-n // M), desc=label, enabled=progress and jax.process_index() == 0)
     outs = []
+    resumed = [0]
+
+    def chunk_out(c: int, start: int, stop: int, mesh_):
+        out = store.get(c) if store is not None else None
+        if out is not None:
+            resumed[0] += 1
+            return out
+        out = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh_, pad_to=M)
+        if store is not None:
+            store.put(c, out)
+        return out
+
     t0 = time.perf_counter()
     if nproc > 1 and mesh is None:
-        outs = _distributed_chunks(setup, seed, n, M, bar)
+        outs = _distributed_chunks(chunk_out, n, M, bar)
     else:
-        for start in range(0, n, M):
-            stop = min(start + M, n)
-            out = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh, pad_to=M)
+        for c, start in enumerate(range(0, n, M)):
+            out = chunk_out(c, start, min(start + M, n), mesh)
             outs.append(out)
             bar.update(1, crashed=int(np.sum(out["crash_code"] != 0)))
     bar.close()
@@ -232,17 +311,18 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         for k, v in cat["info"].items():
             r[k] = float(v[i])
         rows.append(r)
-    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall)
+    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall, resumed[0])
 
 
 _DIST_CALLS = [0]
 
 
-def _distributed_chunks(setup: MCSetup, seed: int, n: int, M: int, bar) -> list:
+def _distributed_chunks(chunk_out, n: int, M: int, bar) -> list:
     """Chunks of ``M`` flights dealt round-robin over the processes of a ``jax.distributed`` job.
 
-    Each process flies its chunks on its local devices (the same compiled shape as a
-    1-process run with chunk ``M``) and publishes each chunk's outputs as it finishes;
+    Each process flies its chunks on its local devices (``chunk_out(c, start, stop, mesh)``:
+    the same compiled shape as a 1-process run with chunk ``M``, read back from the
+    run's store when there) and publishes each chunk's outputs as it finishes;
     then every process collects the others' (the coordination service's key-value
     store, :func:`mpnc_jax.distributed.fetch`: a lost process fails the call by name).
     Returns the chunks' outputs in flight order.
@@ -257,8 +337,7 @@ def _distributed_chunks(setup: MCSetup, seed: int, n: int, M: int, bar) -> list:
     starts = list(range(0, n, M))
     outs: list = [None] * len(starts)
     for c in range(me, len(starts), P):
-        start, stop = starts[c], min(starts[c] + M, n)
-        outs[c] = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh, pad_to=M)
+        outs[c] = chunk_out(c, starts[c], min(starts[c] + M, n), mesh)
         distributed.publish(f"{tag}/{c}", outs[c])
         bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
     for c in range(len(starts)):

@@ -61,6 +61,47 @@ def test_disturbed_flights_reproducible_and_chunk_independent(sc):
     assert c.rows[0]["cost"] != b.rows[0]["cost"]
 
 
+def test_chunk_store_resumes_only_the_missing_chunks_with_equal_rows(sc, tmp_path):
+    """A run killed after its first chunk keeps it; the rerun flies only the rest and its rows are
+    the uninterrupted run's. A chunk file of other settings is never read (the key differs)."""
+    from mpnc_jax.montecarlo import ChunkStore, settings_key
+
+    full = _mc(sc, 6, "moderate", 1.0, chunk=4)
+    key = settings_key({"n": 6, "chunk": 4, "wind": "moderate"})
+    assert key != settings_key({"n": 6, "chunk": 4, "wind": "light"})
+    store = ChunkStore(tmp_path, key)
+    store.put(0, store_out := _chunk0(sc))
+    res = _mc(sc, 6, "moderate", 1.0, chunk=4, store=store)
+    assert res.resumed_chunks == 1
+    assert [r["cost"] for r in res.rows] == [r["cost"] for r in full.rows]
+    assert [r["pert_mass"] for r in res.rows] == [r["pert_mass"] for r in full.rows]
+    assert store.get(1) is not None   # the chunk it flew is on disk
+    again = _mc(sc, 6, "moderate", 1.0, chunk=4, store=store)
+    assert again.resumed_chunks == 2 and [r["cost"] for r in again.rows] == [r["cost"] for r in full.rows]
+    (tmp_path / key / "chunk-000001.pkl").write_bytes(b"partial")   # a torn file is flown again
+    assert _mc(sc, 6, "moderate", 1.0, chunk=4, store=store).resumed_chunks == 1
+    assert store_out is not None
+
+
+def _chunk0(sc):
+    """The outputs of flights 0..3 as the first chunk of a 6-flight run with chunk 4 computes them."""
+    from mpnc_jax.montecarlo import ChunkStore
+
+    class Keep(ChunkStore):
+        def __init__(self):
+            self.kept = {}
+
+        def get(self, c):
+            return None
+
+        def put(self, c, out):
+            self.kept[c] = out
+
+    k = Keep()
+    _mc(sc, 4, "moderate", 1.0, chunk=4, store=k)
+    return k.kept[0]
+
+
 def test_crashes_are_recorded_not_dropped(sc):
     # a 250 ft/s side wind (same compiled program: a custom WindModel) throws the helicopter off the path
     wm = wind_model("severe", airspeed_ftps=20.0, dt=sc.plant.dt, steady_ned=(0.0, 250.0, 0.0))
