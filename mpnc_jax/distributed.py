@@ -201,9 +201,22 @@ _POLL_MS = 2000
 
 
 def _client():
-    from jax._src import distributed as _d   # the runtime client jax.distributed.initialize made
+    """The coordination-service client ``jax.distributed.initialize`` made.
 
-    c = _d.global_state.client
+    JAX has no public handle on it (its own ``jax.experimental.multihost_utils`` reads
+    the same private ``jax._src.distributed.global_state.client``); this is the one place
+    mpnc_jax touches it, and a JAX without it gets a clear error instead of an
+    AttributeError deep in a job.
+    """
+    try:
+        from jax._src import distributed as _d
+
+        c = _d.global_state.client
+    except (ImportError, AttributeError) as err:
+        import jax
+
+        raise RuntimeError(f"this JAX ({jax.__version__}) does not expose the coordination-service client "
+                           f"mpnc_jax's multi-process exchange uses ({err}); run with one process") from None
     if c is None:
         raise RuntimeError("jax.distributed is not initialized")
     return c
