@@ -3,8 +3,11 @@
 ``python -m benchmarks distributed [--quick] [--out DIR] [--n N] [--chunk C] [--steps S]``
 
 Runs ``mpnc montecarlo --controller sdre --local-processes P`` for P = 1, 2 (helicopter,
-moderate wind, uncertainty 1; a warm-up run first fills a private compilation cache, so
-both timed runs skip XLA compiles) and reports the flying wall time (``wall_seconds`` in
+moderate wind, uncertainty 1), each P twice into a private compilation cache: the first
+run of each P warms the cache for that job layout (a multi-process job's programs need
+not share the 1-process job's cache entries), the second is timed; every run writes to
+its own directory (finished chunks are resumed from the output directory, so a reused
+one would fly nothing). It reports the flying wall time (``wall_seconds`` in
 montecarlo.json: process 0's chunks plus the exchange) and the whole command's wall time
 (process start-up, trim and design included). Both runs give the same rows (checked).
 """
@@ -32,16 +35,16 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     tmp = tempfile.mkdtemp(prefix="mpnc-dist-bench-")
     env = {**os.environ, "MPNC_CACHE_DIR": os.path.join(tmp, "cache")}
     rows, costs = [], {}
-    for procs in (None, 1, 2):   # None: the warm-up run (fills the cache)
-        d = os.path.join(tmp, f"p{procs}")
+    for procs, timed in ((1, False), (1, True), (2, False), (2, True)):   # untimed: warms the cache
+        d = os.path.join(tmp, f"p{procs}-{'timed' if timed else 'warm-up'}")
         cmd = [sys.executable, "-m", "mpnc_jax.cli", "montecarlo", "--controller", "sdre", "--n", str(a.n),
                "--chunk", str(a.chunk), "--wind", "moderate", "--uncertainty", "1", "--out", d, "--quiet",
-               "--local-processes", str(procs or 1)] + (["--steps", str(a.steps)] if a.steps else [])
+               "--local-processes", str(procs)] + (["--steps", str(a.steps)] if a.steps else [])
         t0 = time.perf_counter()
         subprocess.run(cmd, env=env, check=True, timeout=3600, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - t0
         res = json.load(open(os.path.join(d, "montecarlo.json")))
-        if procs is None:
+        if not timed:
             continue
         costs[procs] = [(r["cost"], r["crash_code"]) for r in res["rows"]]
         rows.append({"processes": procs, "flights": a.n, "chunk": a.chunk,
