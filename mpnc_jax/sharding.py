@@ -7,15 +7,25 @@ sharded the same way. The batch is padded to a multiple of the device count
 (by repeating the last item, so padding never creates invalid inputs) and
 trimmed after. The same code runs on one CPU, several GPUs, or several hosts.
 
-Multi-host launch (the same code path): start one process per host with
+One global mesh over several hosts (the same code path): start one process per host with
 
     import jax
     jax.distributed.initialize(coordinator_address="host0:1234",
                                num_processes=N, process_id=i)   # or no args on SLURM / TPU
     import mpnc_jax; mpnc_jax.enable_x64()
+    from mpnc_jax import registry
     from mpnc_jax.montecarlo import run_montecarlo
-    rows = run_montecarlo("sdre", n=4096, wind="moderate", uncertainty=1.0, seed=0)
+    from mpnc_jax.scenario import make_controller
+    from mpnc_jax.sharding import batch_mesh
 
+    system = registry.get("helicopter")
+    sc = system.build()
+    res = run_montecarlo(sc, make_controller("sdre", sc), 4096, system.perturbation(sc, "moderate", 1.0),
+                         seed=0, chunk=256, mesh=batch_mesh())
+
+(Without ``mesh``, a multi-process :func:`~mpnc_jax.montecarlo.run_montecarlo` deals
+chunks to the processes instead, each flying on its local devices: the CLI's
+``mpnc montecarlo --num-processes N``, :mod:`mpnc_jax.distributed`.)
 ``batch_mesh()`` then spans ``jax.devices()`` of all processes; every process
 builds the same inputs from the seed, :func:`batch_map` places them with
 ``jax.make_array_from_callback`` (each process supplies only its addressable
