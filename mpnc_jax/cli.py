@@ -162,18 +162,15 @@ def prepare_out(path: str | None) -> str | None:
 
 
 def _check_mpnc_options(a) -> None:
-    from mpnc_jax.scenario import mpnc_defaults
-
     if a.alpha is not None and not (math.isfinite(a.alpha) and 0.0 <= a.alpha <= 1.0):
         raise UsageError(f"--alpha must lie in [0, 1], got {a.alpha}")
     for k in ("hidden", "horizon", "update", "epochs"):
         if getattr(a, k) is not None and getattr(a, k) < 1:
             raise UsageError(f"--{k} must be >= 1, got {getattr(a, k)}")
-    d = mpnc_defaults()   # the system's own defaults are checked again when the controller is built
-    horizon = d["horizon"] if a.horizon is None else a.horizon
-    update = d["update"] if a.update is None else a.update
-    if horizon < update:
-        raise UsageError(f"--horizon ({horizon}) must be >= --update ({update})")
+    # only a pair given in full is checked here: an option left out takes the system's default,
+    # known once its scenario is built (where the pair is checked again, with a one-line error)
+    if a.horizon is not None and a.update is not None and a.horizon < a.update:
+        raise UsageError(f"--horizon ({a.horizon}) must be >= --update ({a.update})")
 
 
 def _check_flight_speed(a) -> None:
