@@ -7,9 +7,19 @@ path; the paper's costs only there); plus the SDRE-alone row. An entry whose fli
 leaves the model's envelope is kept and shown as such (reason and time; its cost
 then covers only the samples before the crash), never dropped.
 
+Seeds (issue 13): every MPNC entry flies ``--seeds N`` network seeds (default 8,
+quick 2; seed i's key is ``PRNGKey(i)``) as one vmapped program
+(:mod:`benchmarks.seeds`); its row reports ``n_seeds``, ``costs`` (per seed),
+``cost_mean``, ``cost_sd``, ``cost_min``, ``cost_max``, ``n_crashed``, and the
+Table 2 cell shows mean +/- sd (and the crash count). ``cost``, ``crashed`` and the
+timing columns are those of one chunked, timed flight of seed 0, as before.
+Where both are flown, each (hidden, horizon/update) is compared with and without
+the cost-to-go by paired differences over the seeds (with minus without, 95 % t
+interval). The SDRE row has no network and flies once.
+
 Options: ``--system NAME`` ``--speed V`` ``--hidden 50,200`` ``--hu 10/2,25/5,50/10`` ``--phi on,off`` ``--epochs E``
-``--steps N`` ``--level L``. Quick mode: 16 neurons, 4/2, both phi settings, 2
-epochs, first 12 samples.
+``--steps N`` ``--level L`` ``--seeds N``. Quick mode: 16 neurons, 4/2, both phi settings, 2
+epochs, first 12 samples, 2 seeds.
 """
 from __future__ import annotations
 
@@ -17,6 +27,7 @@ import argparse
 
 from benchmarks._common import RowStore, add_system_options, describe_system, load_scenario
 from benchmarks.mpnc import mpnc_flight
+from benchmarks.seeds import add_seed_options, check_seeds, compare, fmt_diff, fmt_mean_sd, mpnc_seeds
 
 #: The paper's Table 2 (cost; level 3, 10 epochs; None: left the simulator's envelope).
 PAPER_TABLE2 = {
@@ -31,9 +42,26 @@ PAPER_SDRE = 31.28
 def _entry(r) -> str:
     if r.get("status") != "ok":
         return f"{r.get('status')}: {str(r.get('error', ''))[:60]}"
+    if r.get("n_seeds"):
+        txt = fmt_mean_sd(r)
+        if r.get("n_crashed"):
+            reasons = sorted({str(x) for x in r.get("crash_reasons", [])})
+            txt += f" [{', '.join(reasons)}; first @ {min(r['crash_times_s']):.1f} s]"
+        return txt
     if r.get("crashed"):
         return f"{r['crash_reason']} @ {r['crash_time_s']:.1f} s (cost so far {r['cost']:.1f})"
     return f"{r['cost']:.2f}"
+
+
+def mpnc_row(sc, a, h, n, u, ph) -> dict:
+    """One grid entry: the timed chunked flight of seed 0 and the vmapped flights of seeds 0 .. N-1."""
+    row = mpnc_flight(sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph,
+                      steps=a.steps, progress=f"grid {h} {n}/{u} phi={'on' if ph else 'off'}")
+    seeds = mpnc_seeds(sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph,
+                       n_seeds=a.seeds, steps=a.steps)
+    c0 = seeds["costs"][0]
+    row["seed0_rel_diff"] = abs(row["cost"] - c0) / max(abs(c0), 1e-300)
+    return {**row, **seeds}
 
 
 def sdre_row(sc, steps) -> dict:
@@ -63,6 +91,7 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=12 if quick else None,
                    help="samples per flight (default: the whole path; quick 12)")
     p.add_argument("--level", default="3", help="simplification level (default 3)")
+    add_seed_options(p, quick)
     from mpnc_jax import distributed
 
     distributed.add_options(p)
@@ -92,6 +121,7 @@ def _distributed(a, quick, out, argv):
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
     a = options(quick).parse_args(list(argv or []))
+    a.seeds = check_seeds(a.seeds, "python -m benchmarks grid")
     me, nproc = _distributed(a, quick, out, list(argv or []))
     hiddens = [int(h) for h in a.hidden.split(",")]
     hus = [tuple(int(v) for v in s.split("/")) for s in a.hu.split(",")]
@@ -107,12 +137,10 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
               lambda: sdre_row(sc, a.steps))]
     for (h, n, u, ph) in configs:
         settings = {"controller": "mpnc", "level": a.level, "hidden": h, "horizon": n, "update": u,
-                    "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, **sys_settings,
+                    "cost_to_go": ph, "epochs": a.epochs, "steps": steps_s, **sys_settings, "seeds": a.seeds,
                     "paper_cost": PAPER_TABLE2.get((h, n, u, ph), "n/a") if heli else "n/a"}
         key = "|".join(f"{k}={v}" for k, v in settings.items() if k != "paper_cost")
-        items.append((key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_flight(
-            sc, level=a.level, hidden=h, horizon=n, update=u, epochs=a.epochs, cost_to_go=ph, steps=a.steps,
-            progress=f"grid {h} {n}/{u} phi={'on' if ph else 'off'}")))
+        items.append((key, settings, lambda h=h, n=n, u=u, ph=ph: mpnc_row(sc, a, h, n, u, ph)))
     # several processes: item i is process (i % count)'s; each compiles and flies only its own and
     # appends its rows to the one store; after a barrier process 0 reads them all back and reports
     mine = [it for i, it in enumerate(items) if i % nproc == me]
@@ -147,6 +175,26 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
                 cells.append(r["entry"] if r else "-")
         lines.append(f"| MPNC {'with' if ph else 'without'} phi | " + " | ".join(cells) + " |")
     lines.append(f"| SDRE alone | {rows[0]['entry']} |" + " |" * (len(heads) - 1))
+    phi_lines = []
+    if True in phis and False in phis:
+        def find(h, n, u, ph):
+            return next((r for r in rows if r.get("controller") == "mpnc" and r.get("status") == "ok"
+                         and r.get("hidden") == h and r.get("horizon") == n and r.get("update") == u
+                         and r.get("cost_to_go") == ph and r.get("n_seeds")), None)
+
+        cells = []
+        for h in hiddens:
+            for (n, u) in hus:
+                on, off = find(h, n, u, True), find(h, n, u, False)
+                if on is not None and off is not None:
+                    d = compare(on, off)
+                    on["phi_diff"] = fmt_diff(d)
+                    on.update({f"phi_{k}": v for k, v in d.items()})
+                    cells.append(fmt_diff(d))
+                else:
+                    cells.append("-")
+        phi_lines = ["| | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads),
+                     "| with minus without phi | " + " | ".join(cells) + " |"]
     notes = [
         f"{describe_system(sys_settings)}; "
         f"{'QUICK (tiny sizes, first ' + str(a.steps) + ' samples)' if quick else 'paper grid'}; level {a.level}, "
@@ -154,8 +202,15 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         "Table 2 layout (hidden / horizon/update):\n\n" + "\n".join(lines) + "\n",
         (f"paper (FlightLab): SDRE alone {PAPER_SDRE}; MPNC 6.21-10.78; shape to compare, not digits." if heli
          else "paper_cost: the paper flew the helicopter only (n/a here)."),
+        f"seeds: each MPNC entry = cost mean +/- sd over seeds 0..{a.seeds - 1} (network initialized by "
+        f"PRNGKey(i); one vmapped program), crashed seeds counted (their cost covers only the samples before the "
+        f"crash); cost, crashed, seconds, compile_s, update_p95_s: one chunked, timed flight of seed 0.",
         "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
     ]
-    columns = ["controller", "hidden", "horizon", "update", "cost_to_go", "status", "entry", "cost", "crashed",
-               "paper_cost", "seconds", "compile_s", "update_p95_s"]
+    if phi_lines:
+        notes.insert(2, "cost-to-go paired over the seeds neither crashed on: with minus without phi, mean "
+                        "[95 % t interval], * = the interval excludes 0:\n\n" + "\n".join(phi_lines) + "\n")
+    columns = ["controller", "hidden", "horizon", "update", "cost_to_go", "status", "entry", "n_seeds", "cost_mean",
+               "cost_sd", "cost_min", "cost_max", "n_crashed", "phi_diff", "paper_cost", "seconds", "compile_s",
+               "update_p95_s"]
     return {"rows": rows, "columns": columns, "notes": notes}

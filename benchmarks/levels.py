@@ -23,9 +23,21 @@ on loop-free programs (``flops_check`` in the JSON): one derivative evaluation
 the compiled HLO counts more because fusion duplicates cheap producers), and one
 truth step (2 RK4 substeps = 8 derivative evaluations: ours vs 8 x one derivative).
 
+Seeds (issue 13). Every level flies ``--seeds N`` network seeds (default 8, quick
+2; seed i's key is ``PRNGKey(i)``) as one vmapped program (:mod:`benchmarks.seeds`):
+the row reports ``n_seeds``, ``costs`` (per seed), ``cost_mean``, ``cost_sd``,
+``cost_min``, ``cost_max``, ``n_crashed``. The timing, latency and flop columns
+(``seconds``, ``compile_s``, ``gflops``, ...) and ``cost`` are those of one chunked
+flight of seed 0 (:func:`benchmarks.mpnc.mpnc_flight`, as before), checked against
+seed 0 of the batch (``seed0_rel_diff``). Levels are compared with the reference
+level (``--reference``, default accurate, else the first level) by paired
+differences over the seeds (``diff_*``: level minus reference, mean, 95 % t
+interval, ``diff_significant`` when it excludes 0; seeds on which either crashed
+are left out), and every pair of levels in a matrix in the notes.
+
 Options: ``--system``, ``--speed``, ``--levels``, ``--steps``, ``--hidden``, ``--horizon``,
-``--update``, ``--epochs`` (as for ``mpnc``). With ``--out DIR``: ``DIR/levels.png`` (cost against time, ours
-and the paper's Table 1).
+``--update``, ``--epochs`` (as for ``mpnc``), ``--seeds N``, ``--reference LEVEL``. With ``--out DIR``:
+``DIR/levels.png`` (cost against time, ours and the paper's Table 1).
 """
 from __future__ import annotations
 
@@ -35,7 +47,8 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks._common import RowStore, describe_system, jaxpr_flops, load_scenario, xla_cost
-from benchmarks.mpnc import mpnc_flight, parse_options, sda_trips, settings_of
+from benchmarks.mpnc import mpnc_flight, sda_trips, settings_of
+from benchmarks.seeds import add_seed_options, check_seeds, compare, fmt_diff, fmt_mean_sd, mpnc_seeds
 
 #: The paper's Table 1 (200 neurons, 25/5; Pentium-3 750 MHz, MATLAB): cost, GFLOPs, seconds.
 PAPER_TABLE1 = {
@@ -116,9 +129,15 @@ def plot(rows, path) -> None:
     fig = Figure(figsize=(15, 4.4))
     ax = fig.subplots(1, 3)
     for r in ok:
-        ax[0].scatter(r["seconds"], r["cost"], color="C0")
-        ax[0].annotate(r["level"], (r["seconds"], r["cost"]), textcoords="offset points", xytext=(4, 4))
-    ax[0].set(xscale="log", xlabel="flight wall time [s] (ours)", ylabel="accumulated cost (ours, eq. 3)",
+        sd = r.get("cost_sd") or 0.0
+        ax[0].errorbar([r["seconds"]], [r["cost_mean"]], yerr=[[r["cost_mean"] - r["cost_min"]],
+                                                               [r["cost_max"] - r["cost_mean"]]],
+                       fmt="none", ecolor="C0", alpha=0.4)
+        ax[0].errorbar([r["seconds"]], [r["cost_mean"]], yerr=[sd], fmt="o", color="C0", capsize=3)
+        ax[0].annotate(r["level"], (r["seconds"], r["cost_mean"]), textcoords="offset points", xytext=(4, 4))
+    n = ok[0]["n_seeds"] if ok else 0
+    ax[0].set(xscale="log", xlabel="flight wall time [s] (ours, seed 0)",
+              ylabel=f"accumulated cost (ours, eq. 3): mean +/- sd, min-max over {n} seeds",
               title="mpnc_jax, this machine")
     for lv, (c, _g, t) in PAPER_TABLE1.items():
         ax[1].scatter(t / 60.0, c, color="C1", marker="s")
@@ -129,9 +148,9 @@ def plot(rows, path) -> None:
     for lv, (c, _g, t) in PAPER_TABLE1.items():
         ax[2].scatter(t / pa[2], c / pa[0], color="C1", marker="s", label="paper" if lv == "accurate" else None)
         ax[2].annotate(lv, (t / pa[2], c / pa[0]), textcoords="offset points", xytext=(4, -10), color="C1")
-    if acc is not None and acc["seconds"] > 0 and acc["cost"] > 0:
+    if acc is not None and acc["seconds"] > 0 and acc["cost_mean"] > 0:
         for r in ok:
-            xs, ys = r["seconds"] / acc["seconds"], r["cost"] / acc["cost"]
+            xs, ys = r["seconds"] / acc["seconds"], r["cost_mean"] / acc["cost_mean"]
             ax[2].scatter(xs, ys, color="C0", label="ours" if r["level"] == "accurate" else None)
             ax[2].annotate(r["level"], (xs, ys), textcoords="offset points", xytext=(4, 4), color="C0")
     ax[2].set(xscale="log", xlabel="time / time(accurate)", ylabel="cost / cost(accurate)",
@@ -147,7 +166,56 @@ def options(quick: bool = False):
     """The same options as ``python -m benchmarks mpnc``."""
     from benchmarks.mpnc import options as mpnc_options
 
-    return mpnc_options(quick, prog="levels")
+    p = mpnc_options(quick, prog="levels")
+    add_seed_options(p, quick)
+    p.add_argument("--reference", default=None, metavar="LEVEL",
+                   help="level the others are compared with by paired differences over the seeds "
+                        "(default accurate if flown, else the first of --levels)")
+    return p
+
+
+def parse_options(argv, quick: bool):
+    """Parsed options; bad values (``--seeds 0``, an unknown level or reference) exit with one line, before any work."""
+    from benchmarks.mpnc import LEVEL_NAMES
+
+    a = options(quick).parse_args(list(argv or []))
+    a.levels = [s.strip() for s in a.levels.split(",") if s.strip()]
+    a.seeds = check_seeds(a.seeds, "python -m benchmarks levels")
+    bad = [lv for lv in a.levels if lv not in LEVEL_NAMES]
+    if bad or not a.levels:
+        raise SystemExit(f"python -m benchmarks levels: error: --levels: unknown level(s) {bad or a.levels!r}; "
+                         f"choose from {','.join(LEVEL_NAMES)}")
+    if a.reference is None:
+        a.reference = "accurate" if "accurate" in a.levels else a.levels[0]
+    elif a.reference not in a.levels:
+        raise SystemExit(f"python -m benchmarks levels: error: --reference {a.reference!r} is not one of --levels "
+                         f"{','.join(a.levels)}")
+    return a
+
+
+def level_row(sc, lv, a, trips) -> dict:
+    """One level: the timed chunked flight of seed 0 and the vmapped flights of seeds 0 .. N-1."""
+    row = mpnc_flight(sc, level=lv, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
+                      steps=a.steps, progress=f"levels {lv}", flops=True, while_trips=trips)
+    seeds = mpnc_seeds(sc, level=lv, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
+                       n_seeds=a.seeds, steps=a.steps)
+    c0 = seeds["costs"][0]
+    row["seed0_rel_diff"] = abs(row["cost"] - c0) / max(abs(c0), 1e-300)
+    return {**row, **seeds}
+
+
+def _pair_matrix(rows) -> str:
+    """Markdown matrix of paired mean differences (row level minus column level), ``*`` = significant."""
+    ok = [r for r in rows if r.get("status") == "ok" and r.get("n_seeds", 0) >= 2]
+    if len(ok) < 2:
+        return ""
+    lines = ["| row - column | " + " | ".join(r["level"] for r in ok) + " |", "|---|" + "---|" * len(ok)]
+    for r in ok:
+        cells = []
+        for c in ok:
+            cells.append("" if c is r else fmt_diff(compare(r, c)))
+        lines.append(f"| {r['level']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def run(quick: bool = False, out=None, argv=()) -> dict:
@@ -155,19 +223,22 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     _, sc, sys_settings = load_scenario(a.system, a.speed)
     check = flops_check(sc)
     trips = sda_trips(sc)
-    settings = settings_of(a, sys_settings)
+    settings = {**settings_of(a, sys_settings), "seeds": a.seeds}
     heli = sc.name == "helicopter"
     store = RowStore(out, "levels", progress_desc="levels", total=len(a.levels))
     rows = []
     for lv in a.levels:
         key = f"level={lv}|" + "|".join(f"{k}={v}" for k, v in settings.items())
-        rows.append(store.run(key, {"level": lv, **settings},
-                              lambda lv=lv: mpnc_flight(sc, level=lv, hidden=a.hidden, horizon=a.horizon,
-                                                        update=a.update, epochs=a.epochs, steps=a.steps,
-                                                        progress=f"levels {lv}", flops=True, while_trips=trips)))
+        rows.append(store.run(key, {"level": lv, **settings}, lambda lv=lv: level_row(sc, lv, a, trips)))
     store.close()
     acc = next((r for r in rows if r["level"] == "accurate" and r["status"] == "ok"), None)
+    ref = next((r for r in rows if r["level"] == a.reference and r["status"] == "ok"), None)
     for r in rows:
+        r["reference"] = a.reference
+        if ref is not None and r["status"] == "ok":
+            r.update(compare(r, ref) if r is not ref else {"diff_n_pairs": r["n_seeds"]})
+            r["diff"] = "reference" if r is ref else fmt_diff(r)
+            r["cost_mean_sd"] = fmt_mean_sd(r)
         paper = PAPER_TABLE1.get(r["level"]) if heli else None   # the paper flew the helicopter
         if paper:
             r["paper_cost"], r["paper_gflops"], r["paper_seconds"] = paper
@@ -175,7 +246,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             r["paper_cost_ratio"], r["paper_gflops_ratio"], r["paper_seconds_ratio"] = (
                 paper[0] / pa[0], paper[1] / pa[1], paper[2] / pa[2])
         if acc is not None and r["status"] == "ok":
-            r["cost_ratio"] = r["cost"] / acc["cost"]
+            r["cost_ratio"] = r["cost_mean"] / acc["cost_mean"]
             r["gflops_ratio"] = r["gflops"] / acc["gflops"]
             r["seconds_ratio"] = r["seconds"] / acc["seconds"]
     notes = [
@@ -184,8 +255,14 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         f"gflops: loop-aware count of the update and advance programs x calls; Riccati SDA while loops "
         f"taken at the measured median of {trips:g} iterations; xla_gflops_loops_once: XLA's cost analysis "
         f"of the same compiled programs (every loop body counted once), shown to make the undercount visible.",
-        "seconds: flight wall time without compile (the paper's 'time' is its whole simulation run); "
-        "ratios are to the accurate level of this same run.",
+        f"seeds: every level flew seeds 0..{a.seeds - 1} (PRNGKey(i) initializes the network) as one vmapped "
+        f"program; cost_mean/sd/min/max over them (sd with ddof 1), n_crashed counts crashed seeds (their cost "
+        f"covers only the samples before the crash); cost_ratio = cost_mean / accurate's cost_mean.",
+        f"diff: level minus reference level {a.reference}, paired over the seeds neither crashed on: mean "
+        f"[95 % t interval]; * = the interval excludes 0 (a significant difference at the 5 % level).",
+        "seconds, compile_s, gflops, cost: one chunked, timed flight of seed 0 (seed0_rel_diff: its cost against "
+        "seed 0 of the vmapped batch); the paper's 'time' is its whole simulation run; ratios are to the "
+        "accurate level of this same run.",
         "CPU shared with other sessions: timings are noisy; load average is recorded in each row's machine.",
     ]
     if out:
@@ -195,7 +272,12 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             notes.append(f"plot: {path}")
         except Exception as exc:   # noqa: BLE001 - a plot failure must not lose the table
             notes.append(f"plot failed: {type(exc).__name__}: {exc}")
-    columns = ["level", "status", "cost", "cost_ratio", "gflops", "gflops_ratio", "seconds", "seconds_ratio",
-               "compile_s", "crashed", "xla_gflops_loops_once", "paper_cost", "paper_gflops", "paper_seconds"]
+    matrix = _pair_matrix(rows)
+    if matrix:
+        notes.append("paired differences between every two levels (row minus column; mean [95 % t interval], "
+                     "* = significant):\n\n" + matrix + "\n")
+    columns = ["level", "status", "n_seeds", "cost_mean", "cost_sd", "cost_min", "cost_max", "n_crashed", "diff",
+               "cost_ratio", "gflops", "gflops_ratio", "seconds", "seconds_ratio", "compile_s", "seeds_wall_s",
+               "seeds_compile_s", "xla_gflops_loops_once", "paper_cost", "paper_gflops", "paper_seconds"]
     return {"rows": rows, "columns": columns, "notes": notes, "settings": settings, "flops_check": check,
             "sda_trips": trips}
