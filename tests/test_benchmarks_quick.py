@@ -90,6 +90,8 @@ def test_levels_quick(out):
     assert row["status"] == "ok", row
     for k in ("level", "cost", "gflops", "seconds"):
         assert k in row
+    # --quick flies 2 network seeds per level (issue 13); seed 0 is the timed flight
+    assert row["n_seeds"] == 2 and len(row["costs"]) == 2 and row["seed0_rel_diff"] < 1e-12
     # loop-aware count exceeds XLA's loops-once count (epochs x horizon loops)
     assert row["gflops"] > row["xla_gflops_loops_once"] > 0
     chk = rep["flops_check"]
@@ -112,6 +114,9 @@ def test_grid_quick(out):
     assert rep["rows"][0]["controller"] == "sdre" and rep["rows"][0]["status"] == "ok"
     assert len(rep["rows"]) == 2 and rep["rows"][1]["status"] == "ok"
     assert "MPNC with phi" in rep["notes"][1]
+    m = rep["rows"][1]
+    assert m["n_seeds"] == 2 and len(m["costs"]) == 2 and " +/- " in m["entry"] and "seeds=2" in m["key"]
+    assert "n_seeds" not in rep["rows"][0]   # SDRE has no network: one flight
 
 
 def test_flight_quick_via_dispatcher(out, capsys):

@@ -156,3 +156,30 @@ def test_levels_rows_carry_the_seed_statistics_and_resume(sc, tmp_path):
     assert saved[0]["costs"] == row["costs"]
     again = levels.run(quick=True, out=tmp_path, argv=ARGV)
     assert again["rows"][0]["resumed"] and again["rows"][0]["costs"] == row["costs"]
+
+
+def test_grid_table_and_phi_comparison_from_seed_rows(sc, monkeypatch):
+    """The grid's report from seed rows (flights replaced by fixed per-seed costs: only the report logic runs)."""
+    from benchmarks import grid
+    from benchmarks.seeds import seed_row
+
+    def fake_mpnc(sc_, a, h, n, u, ph):
+        base = np.array([100.0, 104.0, 98.0])
+        costs = base - (5.0 + np.array([0.1, -0.2, 0.1])) if ph else base   # phi on: 5 better on every seed
+        r = seed_row({"cost": costs, "crash_code": np.zeros(3, int), "crash_step": -np.ones(3, int),
+                      "wall_s": 0.1, "compile_s": 0.0, "mem_mb": 1.0}, 0.1)
+        return {"cost": float(costs[0]), "crashed": False, "seconds": 0.1, "compile_s": 0.0, **r}
+
+    monkeypatch.setattr(grid, "mpnc_row", fake_mpnc)
+    monkeypatch.setattr(grid, "sdre_row", lambda sc_, steps: {"cost": 300.0, "crashed": False})
+    rep = grid.run(quick=True, out=None, argv=["--system", SYSTEM, "--hidden", "4", "--hu", "2/2", "--phi", "on,off",
+                                               "--seeds", "3"])
+    on = next(r for r in rep["rows"] if r.get("cost_to_go") is True)
+    off = next(r for r in rep["rows"] if r.get("cost_to_go") is False)
+    # on: [94.9, 99.2, 92.9] (mean 95.67, sd 3.22); off: [100, 104, 98] (mean 100.67)
+    assert on["entry"] == "95.67 +/- 3.2 (n=3)" and off["entry"] == "100.7 +/- 3.1 (n=3)"
+    assert on["phi_diff_mean"] == pytest.approx(-5.0) and on["phi_diff_significant"] is True
+    assert on["phi_diff"].endswith("*") and "phi_diff" not in off
+    note = next(n for n in rep["notes"] if n.startswith("cost-to-go paired"))
+    assert "| with minus without phi | -5 [" in note
+    assert "MPNC with phi" in rep["notes"][1] and "95.67 +/- 3.2 (n=3)" in rep["notes"][1]
