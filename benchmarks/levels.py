@@ -204,16 +204,26 @@ def level_row(sc, lv, a, trips) -> dict:
     return {**row, **seeds}
 
 
-def _pair_matrix(rows) -> str:
-    """Markdown matrix of paired mean differences (row level minus column level), ``*`` = significant."""
+def _pair_matrix(rows, alpha: float = 0.05) -> str:
+    """Markdown matrix of paired mean differences (row level minus column level) with 95 % t intervals.
+
+    ``*``: the interval excludes 0 (p < ``alpha`` for that one comparison); ``**``: also
+    significant after Bonferroni over the ``k = n (n - 1) / 2`` pairs of the matrix
+    (p < ``alpha / k``), the reading to use when asking whether *any* two levels differ.
+    """
     ok = [r for r in rows if r.get("status") == "ok" and r.get("n_seeds", 0) >= 2]
     if len(ok) < 2:
         return ""
+    k = len(ok) * (len(ok) - 1) // 2
     lines = ["| row - column | " + " | ".join(r["level"] for r in ok) + " |", "|---|" + "---|" * len(ok)]
     for r in ok:
         cells = []
         for c in ok:
-            cells.append("" if c is r else fmt_diff(compare(r, c)))
+            if c is r:
+                cells.append("")
+                continue
+            d = compare(r, c)
+            cells.append(fmt_diff(d) + ("*" if d.get("diff_p_value", 1.0) < alpha / k else ""))
         lines.append(f"| {r['level']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -274,8 +284,11 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             notes.append(f"plot failed: {type(exc).__name__}: {exc}")
     matrix = _pair_matrix(rows)
     if matrix:
-        notes.append("paired differences between every two levels (row minus column; mean [95 % t interval], "
-                     "* = significant):\n\n" + matrix + "\n")
+        n_ok = matrix.count("\n") - 1
+        notes.append("paired differences between every two levels (row minus column; mean [95 % t interval]; "
+                     "* = the interval excludes 0; ** = also significant after Bonferroni over the "
+                     f"{n_ok * (n_ok - 1) // 2} pairs, p < {0.05 / max(n_ok * (n_ok - 1) // 2, 1):.2g}):\n\n"
+                     + matrix + "\n")
     columns = ["level", "status", "n_seeds", "cost_mean", "cost_sd", "cost_min", "cost_max", "n_crashed", "diff",
                "cost_ratio", "gflops", "gflops_ratio", "seconds", "seconds_ratio", "compile_s", "seeds_wall_s",
                "seeds_compile_s", "xla_gflops_loops_once", "paper_cost", "paper_gflops", "paper_seconds"]

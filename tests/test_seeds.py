@@ -108,9 +108,20 @@ def test_pair_matrix_marks_significant_differences():
     m = _pair_matrix([a, b, c]).splitlines()
     assert m[0].split("|")[2:5] == [" 3 ", " 4 ", " 2 "]
     row4 = m[3]
-    assert row4.startswith("| 4 | +1 [") and row4.split("|")[2].strip().endswith("*")
+    # 4 - 3 = [1, 1.1, 0.9, 1]: p = 1.7e-4 (scipy.stats.ttest_rel) < 0.05 / 3 pairs: Bonferroni-significant too
+    assert row4.startswith("| 4 | +1 [") and row4.split("|")[2].strip().endswith(" **")
     row2 = m[4]
     assert not row2.split("|")[2].strip().endswith("*")
+    # a pair at 0.0167 < p < 0.05 is marked * but not ** with 3 pairs (Bonferroni threshold 0.05 / 3)
+    d = {**base, "level": "1", "costs": [10.0, 11.0, 12.0, 13.0]}
+    e = {**base, "level": "0", "costs": [10.9, 11.3, 13.2, 13.5]}      # +[0.9, 0.3, 1.2, 0.5]
+    from scipy.stats import ttest_rel
+
+    p = ttest_rel(e["costs"], d["costs"]).pvalue
+    m2 = _pair_matrix([d, e, c]).splitlines()
+    cell = m2[3].split("|")[2].strip()
+    assert 0.05 / 3 < p < 0.05   # 0.037
+    assert cell.endswith(" *") and not cell.endswith("**")
 
 
 @pytest.mark.parametrize("bench,extra", [("levels", []), ("grid", [])])
