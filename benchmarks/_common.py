@@ -10,6 +10,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import re
 import resource
 import statistics
 import sys
@@ -161,6 +162,9 @@ def _nonfinite_fields(d: dict) -> list[str]:
     return bad
 
 
+_SEEDS_SUFFIX = re.compile(r"\|seeds=\d+$")
+
+
 class RowStore:
     """Benchmark rows written as they complete; a rerun with the same ``out`` resumes.
 
@@ -178,6 +182,9 @@ class RowStore:
     ``reuse``: names of other benchmarks whose rows in the same ``out`` may stand in
     for this one's (same key = same measurement, e.g. ``mpnc`` reusing the flights
     ``levels`` made); a reused row is copied into this file with ``reused_from``.
+    A row of another benchmark whose key ends in ``|seeds=N`` (a seed row of
+    ``levels`` or ``grid``: its timed flight is seed 0, the single-seed measurement,
+    plus the other seeds' statistics) also stands in for the key without that suffix.
     """
 
     def __init__(self, out: str | os.PathLike | None, name: str, *, progress_desc: str | None = None,
@@ -192,6 +199,9 @@ class RowStore:
                 for k, row in self._read(self.path.parent / f"{other}.jsonl").items():
                     if row.get("status") == "ok":
                         self.reusable[k] = {**row, "reused_from": other}
+                        base = _SEEDS_SUFFIX.sub("", k)
+                        if base != k:
+                            self.reusable.setdefault(base, {**row, "key": base, "reused_from": other})
         self.bar = None
         if progress_desc is not None and total:
             from mpnc_jax.progress import Progress

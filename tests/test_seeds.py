@@ -194,3 +194,15 @@ def test_grid_table_and_phi_comparison_from_seed_rows(sc, monkeypatch):
     note = next(n for n in rep["notes"] if n.startswith("cost-to-go paired"))
     assert "| with minus without phi | -5 [" in note
     assert "MPNC with phi" in rep["notes"][1] and "95.67 +/- 3.2 (n=3)" in rep["notes"][1]
+
+
+def test_rowstore_reuses_a_seed_row_for_the_single_seed_key(tmp_path):
+    from benchmarks._common import RowStore
+
+    lv = RowStore(tmp_path, "levels")
+    lv.run("level=3|hidden=4|seeds=8", {"level": "3"}, lambda: {"cost": 5.0, "n_seeds": 8})
+    mp = RowStore(tmp_path, "mpnc", reuse=("levels",))
+    row = mp.run("level=3|hidden=4", {"level": "3"}, lambda: pytest.fail("the levels seed row must be reused"))
+    assert row["reused_from"] == "levels" and row["cost"] == 5.0 and row["key"] == "level=3|hidden=4"
+    ran = mp.run("level=3|hidden=5", {"level": "3"}, lambda: {"cost": 6.0})   # other settings: flown
+    assert ran["cost"] == 6.0 and "reused_from" not in ran
