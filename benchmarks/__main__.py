@@ -26,6 +26,7 @@ REGISTRY: dict[str, str] = {
     "peers": "benchmarks.peers",
     "startup": "benchmarks.startup",
     "distributed": "benchmarks.distributed",
+    "pareto": "benchmarks.pareto",
 }
 
 
