@@ -171,6 +171,7 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
         "per_step_p95_seconds": float(np.percentile(per_sample, 95)),
         "policy_seconds": statistics.median(per_policy),
         "policy_p95_seconds": float(np.percentile(per_policy, 95)),
+        "policy_total_seconds": float(np.sum(per_policy)),
         "x": np.stack(xs),
         "e": np.stack(es),
         "u": np.stack(us),
@@ -255,48 +256,158 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
 
 # --------------------------------------------------------------------------- NMPC peer
 
+#: The NMPC variants of the benchmark: row key -> (flight options, what the controller's model
+#: is, what state it sees). ``nmpc-level`` is the former (issue 13) model, opt-in only.
+NMPC_VARIANTS = {
+    "nmpc": (dict(model="trim"),
+             "12-state 6DOF rigid body, rotor force frozen at the hover-trim force + quasi-steady B_r u "
+             "(trim is an equilibrium)"),
+    "nmpc-offset-free": (dict(model="trim", offset_free=True),
+                         "as nmpc + constant acceleration-bias estimate over the horizon (one-step prediction "
+                         "error of the model, integrated with gain OFFSET_FREE_GAIN)"),
+    "nmpc-truth-lin": (dict(model="trim", truth_lin=True),
+                       "as nmpc + affine correction re-linearized every solve from the 26-state truth plant's "
+                       "quasi-steady Jacobians at the measured full truth state and the last command "
+                       "(TRUTH INFORMATION, as MPNC has)"),
+    "nmpc-level": (dict(model="level"),
+                   "12-state 6DOF design model, rotor force frozen at (0, 0, -mg) (level equilibrium; the "
+                   "issue-13 model, inconsistent with the trim-attitude reference)"),
+}
+#: What each NMPC variant's controller observes.
+NMPC_STATE_SEEN = {"nmpc": "measured 12-state controller vector",
+                   "nmpc-offset-free": "measured 12-state controller vector (+ its own bias estimate)",
+                   "nmpc-truth-lin": "measured 12-state controller vector + full 26-state truth state "
+                                     "(for the truth Jacobians)",
+                   "nmpc-level": "measured 12-state controller vector"}
+#: Gain of the offset-free bias estimator: per sample, ``d += OFFSET_FREE_GAIN * (x - x_pred) / dt`` on
+#: the six velocity/rate rows (an integrating estimator; 1 would take the whole last error).
+OFFSET_FREE_GAIN = 0.3
+#: Rows of the controller vector the bias ``d`` acts on: u, w, q, v, p, r (accelerations).
+BIAS_ROWS = np.array([0, 1, 2, 4, 5, 7])
+
+
+def truth_quasi_steady(params):
+    """Jitted ``(s (26,), c (4,)) -> (f (12,), A (12, 12), B (12, 4))``: the truth plant's rigid-body
+    derivative and Jacobians with rotor, inflow and servo states residualized at state ``s`` and
+    absolute command ``c`` (rad), in controller order.
+
+    ``A, B`` as :func:`mpnc_jax.systems.helicopter.design.residualize`; ``f = f_s - A_sf A_ff^-1 f_f``,
+    the slow derivative once the fast states settle to first order (holding the slow ones), i.e.
+    the quasi-steady value at ``s``. Units of the controller vector per second.
+    """
+    from mpnc_jax.linalg.solve import gj_solve
+    from mpnc_jax.systems.helicopter.design import TRUTH_TO_CONTROLLER, residualize
+    from mpnc_jax.systems.helicopter.linearize import deriv_and_jacobians, fast_indices
+
+    slow = np.arange(12)
+    fast = np.asarray(fast_indices(params))
+    perm = np.asarray(TRUTH_TO_CONTROLLER)
+
+    @jax.jit
+    def fn(s, c):
+        d, A, B = deriv_and_jacobians(params, s, c)
+        A_r, B_r = residualize(A, B, slow, fast)
+        f = d[slow] - A[np.ix_(slow, fast)] @ gj_solve(A[np.ix_(fast, fast)], d[fast][:, None])[:, 0]
+        return f[perm], A_r[np.ix_(perm, perm)], B_r[perm]
+
+    return fn
+
+
+def _hover_offsets(e: np.ndarray, task, dt: float) -> dict:
+    """Final-hover position offsets (ft) from tracking errors ``e (n, 12)``: at the last scored
+    sample and the mean over the path's final hold (``task.path.hold`` s, or the last 4 s)."""
+    if task.position_index is None or e.shape[0] == 0:
+        return {}
+    pe = np.linalg.norm(np.asarray(e)[:, np.asarray(task.position_index)], axis=1)
+    hold = float(getattr(getattr(task, "path", None), "hold", 4.0))
+    m = max(1, min(pe.size, int(round(hold / dt))))
+    return {"final_offset_ft": float(pe[-1]), "hold_offset_mean_ft": float(pe[-m:].mean())}
+
 
 def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max_iter: int = 30,
-                       max_cpu_time: float | None = None, substeps: int = 1) -> dict:
+                       max_cpu_time: float | None = None, substeps: int = 1, model: str = "trim",
+                       offset_free: bool = False, truth_lin: bool = False, gain: float = OFFSET_FREE_GAIN,
+                       warm_start_dual: bool = True, ipopt_options: dict | None = None) -> dict:
     """CasADi/IPOPT NMPC (:class:`CasadiNMPC`) flown closed loop on the truth plant.
 
     ``max_cpu_time`` defaults to the sample time (0.097 s: the real-time budget of a
     per-sample update; IPOPT measures CPU time of the process). Solved every sample
-    from the measured controller state with the target rows of
-    samples ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution
-    at the measured state (the scenario's SDRE design object, jitted). Returns the
-    :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
+    from the measured controller state with the target rows of samples
+    ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution (the
+    scenario's SDRE design object, jitted) at the state the previous plan predicts at the
+    horizon's end (:meth:`CasadiNMPC.terminal_state_guess`; first solve: the measured state
+    with the heading of the target at ``k + horizon``).
+
+    Variants: ``model`` (``"trim"`` consistent, ``"level"`` the former model);
+    ``offset_free``: an acceleration bias ``d (12,)`` (non-zero on :data:`BIAS_ROWS`) is
+    estimated from the model's one-step prediction error, ``d += gain (x_k - x_pred_k) / dt``
+    (``x_pred_k`` = the corrected model's prediction from ``x_{k-1}, u_{k-1}``), and passed as
+    the constant ``c`` of the correction over the horizon; ``truth_lin``: every solve gets the
+    affine correction that makes the model's value and Jacobians at ``(x_k, u_{k-1})`` equal the
+    truth plant's quasi-steady ones (:func:`truth_quasi_steady` at the full truth state; the
+    controller is given truth information). Both may be combined (the bias then corrects the
+    truth-linearized model).
+
+    Returns the :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
     ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
-    (solves not reporting success) and ``statuses`` (count per IPOPT return status).
-    Raises ImportError when casadi is not installed and ValueError for a scenario the
-    NMPC cannot model (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the
-    helicopter only).
+    (solves not reporting success), ``statuses`` (count per IPOPT return status),
+    ``ipopt_options`` and ``build_seconds``. Raises ImportError when casadi is not installed
+    and ValueError for a scenario the NMPC cannot model
+    (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the helicopter only).
     """
-    from mpnc_jax.systems.helicopter.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
     from mpnc_jax.scenario import sdre_design
+    from mpnc_jax.systems.helicopter.design import IPSI
+    from mpnc_jax.systems.helicopter.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
 
     check_scenario(sc)
+    if not (np.isfinite(gain) and 0.0 < gain <= 1.0):
+        raise ValueError(f"casadi_nmpc_flight: gain must be in (0, 1], got {gain!r}")
     n = sc.n_steps if n_steps is None else int(n_steps)
     max_cpu_time = float(sc.model.dt) if max_cpu_time is None else float(max_cpu_time)
     t0 = time.perf_counter()
     nmpc = CasadiNMPC(sc.model, sc.weights, horizon=horizon, max_iter=max_iter, max_cpu_time=max_cpu_time,
-                      substeps=substeps)
+                      substeps=substeps, model=model, warm_start_dual=warm_start_dual, ipopt_options=ipopt_options)
     build_s = time.perf_counter() - t0
-    N = int(horizon)
+    N, nx, nu = int(horizon), nmpc.nx, nmpc.nu
+    dt = float(sc.model.dt)
     targets = jax.jit(lambda k: target_rows(sc.task, k, N))
     design = sdre_design(sc)
     P_of = jax.jit(lambda x: design.gain(sc.model.sdc, x).P)
+    tq = truth_quasi_steady(sc.truth.params) if truth_lin else None
+    u_trim = np.asarray(sc.model.u_trim, dtype=float)
+    mem = {"x": None, "u": np.zeros(nu), "corr": None, "d": np.zeros(nx)}
 
     def policy(s, x, e, k):
         T = np.asarray(targets(k))
-        P = np.asarray(P_of(jnp.asarray(x)))
-        return nmpc.solve(x, T, P)
+        xN = nmpc.terminal_state_guess()
+        if xN is None:
+            xN = x.copy()
+            xN[IPSI] = T[-1, 6]
+        P = np.asarray(P_of(jnp.asarray(xN)))
+        u_prev = mem["u"]
+        c, Dx, Du = np.zeros(nx), np.zeros((nx, nx)), np.zeros((nx, nu))
+        if truth_lin:
+            f_t, A_t, B_t = (np.asarray(a) for a in tq(s, jnp.asarray(u_trim + u_prev)))
+            f_m, A_m, B_m = nmpc.jacobians(x, u_prev)
+            c, Dx, Du = f_t - f_m, A_t - A_m, B_t - B_m
+        if offset_free:
+            if mem["x"] is not None:
+                x_pred = nmpc.predict(mem["x"], u_prev, mem["corr"])
+                mem["d"][BIAS_ROWS] += gain * (x - x_pred)[BIAS_ROWS] / dt
+            c = c + mem["d"]
+        corr = (c, Dx, Du, x, u_prev) if (truth_lin or offset_free) else None
+        u, info = nmpc.solve(x, T, P, corr)
+        mem.update(x=x, u=u, corr=corr)
+        info["bias"] = mem["d"].copy() if offset_free else None
+        return u, info
 
     x0 = np.asarray(sc.x0)
 
     def warmup():
         jax.block_until_ready(targets(0))
         jax.block_until_ready(P_of(jnp.asarray(x0)))
+        if tq is not None:
+            jax.block_until_ready(tq(sc.s0, jnp.asarray(u_trim)))
 
     out = python_loop_flight(sc, policy, n, warmup=warmup)
     infos = out.pop("infos")
@@ -305,9 +416,14 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     for i in infos:
         statuses[i["status"]] = statuses.get(i["status"], 0) + 1
     out.update(build_seconds=build_s, solve_seconds=statistics.median(secs),
-               solve_p95_seconds=float(np.percentile(secs, 95)),
+               solve_p95_seconds=float(np.percentile(secs, 95)), solve_total_seconds=float(np.sum(secs)),
                iterations_median=float(np.median([i["iterations"] for i in infos])),
-               failures=int(sum(not i["success"] for i in infos)), statuses=statuses)
+               iterations_p95=float(np.percentile([i["iterations"] for i in infos], 95)),
+               failures=int(sum(not i["success"] for i in infos)), statuses=statuses,
+               ipopt_options=dict(nmpc.ipopt_options))
+    if offset_free:
+        out["bias_final"] = infos[-1]["bias"]
+    out.update(_hover_offsets(out["e"], sc.task, dt))
     return out
 
 
