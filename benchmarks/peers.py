@@ -11,10 +11,17 @@ the 20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epoc
   mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
 * ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
   with the chunked driver (per-update latency);
-* ``nmpc casadi``: :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT,
-  multiple shooting on the 6DOF design model, horizon 25, solved every sample, warm
-  started) flown closed loop on the truth plant from a Python loop (helicopter only:
-  another system gets a row ``skipped: helicopter only``);
+* ``nmpc``, ``nmpc-offset-free``, ``nmpc-truth-lin`` (:data:`NMPC_VARIANTS`):
+  :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT, multiple
+  shooting on the 12-state rigid body with the rotor force frozen at the hover-trim
+  force, so the trim is an equilibrium; horizon 25, solved every sample, primal and
+  dual warm start, terminal weight the SDRE ``P`` at the plan's predicted end state):
+  nominal; with an integrating acceleration-bias estimate (offset-free); and with an
+  affine correction from the truth plant's quasi-steady linearization at the measured
+  full truth state every solve (given truth information, as MPNC is). Flown closed loop
+  on the truth plant from a Python loop (helicopter only: another system gets rows
+  ``skipped: helicopter only``). ``nmpc-level`` (only when named in ``--only``) is the
+  former, inconsistent model (issue 13);
 * ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control);
 * ``shooting``: :class:`mpnc_jax.baselines.shooting.ShootingMPC` (control sequence
   optimized directly, level-1 SDC gradient, same horizon / update / epochs and
@@ -26,7 +33,12 @@ jitted); a crash ends scoring as in :func:`mpnc_jax.flight.fly`. ``update_*_ms``
 the wall time of one controller update (MPNC / shooting: one ``plan`` = training
 over the horizon, every 5 samples; NMPC: one solve incl. targets and terminal
 weight, every sample; SDRE: one gain + control, every sample);
-``compute_per_sample_ms`` = flight wall time / samples flown (compile excluded).
+``compute_per_sample_ms`` = flight wall time / samples flown (compile excluded);
+``flight_compute_s``: toolkit rows the flight's wall time (truth steps included), loop
+rows the summed policy time (the truth steps excluded). Each row names the ``model``
+its controller predicts with and the ``state_seen``; ``final_offset_ft`` /
+``hold_offset_mean_ft`` are the position error at the last sample and over the final
+hold.
 A missing peer package is reported as a skipped row, never a crash.
 """
 from __future__ import annotations
@@ -256,6 +268,13 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
 
 # --------------------------------------------------------------------------- NMPC peer
 
+#: Which model and which state the toolkit rows' controllers see (issue 13: every row says so).
+SDRE_INFO = dict(model="12-state SDC design model (Phi(x), Gamma), level attitude balance",
+                 state_seen="measured 12-state controller vector")
+TRUTH_ROLLOUT_INFO = dict(model="26-state truth plant in the forward rollout (gradient through the 12-state "
+                                "SDC design model, level 1-3)",
+                          state_seen="full 26-state truth state (rollout start)")
+
 #: The NMPC variants of the benchmark: row key -> (flight options, what the controller's model
 #: is, what state it sees). ``nmpc-level`` is the former (issue 13) model, opt-in only.
 NMPC_VARIANTS = {
@@ -415,6 +434,8 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     statuses: dict[str, int] = {}
     for i in infos:
         statuses[i["status"]] = statuses.get(i["status"], 0) + 1
+    cpus = [i["cpu_seconds"] for i in infos]
+    out.update(solve_cpu_seconds=statistics.median(cpus), solve_cpu_p95_seconds=float(np.percentile(cpus, 95)))
     out.update(build_seconds=build_s, solve_seconds=statistics.median(secs),
                solve_p95_seconds=float(np.percentile(secs, 95)), solve_total_seconds=float(np.sum(secs)),
                iterations_median=float(np.median([i["iterations"] for i in infos])),
@@ -466,6 +487,9 @@ def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> 
     out["wall_seconds"] = res.wall_seconds
     out["compile_seconds"] = res.compile_seconds
     out["compute_per_sample_ms"] = 1e3 * res.wall_seconds / n_steps
+    out["flight_compute_s"] = res.wall_seconds   # whole flight incl. the truth steps, compile excluded
+    scored = np.asarray(res.records.scored, dtype=bool)
+    out.update(_hover_offsets(np.asarray(res.records.e)[scored], sc.task, float(sc.model.dt)))
     if res.update_seconds is not None:
         lat = np.asarray(res.update_seconds)
         out["update_median_ms"] = 1e3 * float(np.median(lat))
@@ -496,6 +520,10 @@ def _loop_row(r: dict, task) -> dict:
     row["update_median_ms"] = 1e3 * r["policy_seconds"]
     row["update_p95_ms"] = 1e3 * r["policy_p95_seconds"]
     row["updates"] = r["scored_steps"]
+    row["flight_compute_s"] = r["policy_total_seconds"]
+    for k in ("final_offset_ft", "hold_offset_mean_ft"):
+        if k in r:
+            row[k] = r[k]
     return row
 
 
@@ -521,7 +549,8 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
                     help=f"samples to fly (default: the whole path; quick {QUICK_STEPS})")
     ap.add_argument("--epochs", type=int, default=None, help=f"MPNC epochs (default 10; quick {QUICK_EPOCHS})")
     ap.add_argument("--only", default=None, help="comma list of row keys: sdre-jax, sdre-control, mpnc, nmpc, "
-                    "pure-net, pure-net-slow, shooting, shooting-exact (default: all but the last)")
+                    "nmpc-offset-free, nmpc-truth-lin, nmpc-level, pure-net, pure-net-slow, shooting, "
+                    "shooting-exact (default: all but nmpc-level and shooting-exact)")
     return ap
 
 
@@ -583,7 +612,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("sdre-jax"):
-        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **base, "update": 1, "epochs": 0},
+        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **SDRE_INFO, **base, "update": 1, "epochs": 0},
             sdre_jax)
 
     def sdre_control():
@@ -598,7 +627,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return row
 
     if want("sdre-control"):
-        add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **base, "update": 1,
+        add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **SDRE_INFO, **base, "update": 1,
                              "epochs": 0}, sdre_control, needs="control")
 
     # ---- MPNC level 3, paper settings (the plant package's optimizer: an Optimizer value,
@@ -608,22 +637,40 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("mpnc"):
-        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **base, "alpha": 0.7}, mpnc)
+        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 0.7}, mpnc)
 
-    # ---- CasADi NMPC
-    def nmpc():
-        r = casadi_nmpc_flight(sc, n, horizon=25)
-        row = _loop_row(r, sc.task)
-        row.update({k: r[k] for k in ("build_seconds", "iterations_median", "failures")})
-        row["solve_median_ms"] = 1e3 * r["solve_seconds"]
-        row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
-        row["ipopt_statuses"] = r["statuses"]
-        return row
+    # ---- CasADi NMPC variants (NMPC_VARIANTS; nmpc-level, the issue-13 model, only when named)
+    nmpc_iter, nmpc_cpu = 30, dt
 
-    if want("nmpc"):
-        add("nmpc", {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting (6DOF design model)", **base,
-                     "update": 1, "epochs": 0, "ipopt_max_iter": 30, "ipopt_max_cpu_time_s": dt,
-                     "rk4_substeps": 1}, nmpc, needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
+    def nmpc_row(key):
+        def fn():
+            r = casadi_nmpc_flight(sc, n, horizon=25, max_iter=nmpc_iter, max_cpu_time=nmpc_cpu,
+                                   **NMPC_VARIANTS[key][0])
+            row = _loop_row(r, sc.task)
+            row.update({k: r[k] for k in ("build_seconds", "iterations_median", "iterations_p95", "failures",
+                                          "ipopt_options")})
+            row["solve_median_ms"] = 1e3 * r["solve_seconds"]
+            row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
+            row["solve_total_s"] = r["solve_total_seconds"]
+            row["solve_cpu_median_ms"] = 1e3 * r["solve_cpu_seconds"]
+            row["solve_cpu_p95_ms"] = 1e3 * r["solve_cpu_p95_seconds"]
+            row["ipopt_statuses"] = r["statuses"]
+            if "bias_final" in r:
+                row["bias_final"] = [float(v) for v in r["bias_final"]]
+            return row
+        return fn
+
+    for key in NMPC_VARIANTS:
+        if key == "nmpc-level" and (only is None or key not in only):
+            continue
+        if want(key):
+            add(key, {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting, RK4 (exact Hessian)",
+                      "model": NMPC_VARIANTS[key][1].replace("OFFSET_FREE_GAIN", f"{OFFSET_FREE_GAIN:g}"),
+                      "state_seen": NMPC_STATE_SEEN[key], **base, "update": 1, "epochs": 0,
+                      "terminal_cost": "SDRE P at the previous plan's predicted end state",
+                      "warm_start": "primal + dual (shifted), warm_start_init_point yes",
+                      "ipopt_max_iter": nmpc_iter, "ipopt_max_cpu_time_s": nmpc_cpu, "rk4_substeps": 1},
+                nmpc_row(key), needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
 
     # ---- ablations
     def pure_net():
@@ -631,7 +678,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("pure-net"):
-        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **base, "alpha": 1.0}, pure_net)
+        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 1.0}, pure_net)
 
     # the paper's rates were chosen with the SDRE term in the loop; without it the first
     # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
@@ -643,7 +690,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
-        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **base,
+        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base,
                               "alpha": 1.0, "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
 
     def shooting():
@@ -653,7 +700,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("shooting"):
-        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **base}, shooting)
+        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base}, shooting)
 
     def shooting_exact():
         ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=Exact(),
@@ -662,7 +709,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if only is not None and "shooting-exact" in only:   # opt-in: long compile
-        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **base}, shooting_exact)
+        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base}, shooting_exact)
     store.close()
 
     by = {r["row"]: r for r in rows}
@@ -680,17 +727,21 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                      f"{'ok' if sc_row['match_ok'] else 'FAILED'}), max |du| = {sc_row['match_max_du_rad']:.2e} rad; "
                      f"dlqr {1e3 * sc_row['dlqr_seconds']:.2f} ms per call, {100 * sc_row['dlqr_fraction']:.0f}% "
                      f"of the loop, {sc_row['dlqr_failures']} fallbacks")
-    nm = by.get("nmpc", {})
-    if "solve_median_ms" in nm:
-        notes.append(f"NMPC: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 per "
-                     f"solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of {nm['updates']} "
-                     f"solves not successful (statuses {nm['ipopt_statuses']}); build {nm['build_seconds']:.1f} s. "
-                     "Terminal weight = SDRE P at the measured state; yaw error unwrapped once per solve; "
-                     "hard control bounds (no R_sat term needed)")
+    for key in NMPC_VARIANTS:
+        nm = by.get(key, {})
+        if "solve_median_ms" in nm:
+            notes.append(f"{key}: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 "
+                         f"per solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of "
+                         f"{nm['updates']} solves not successful (statuses {nm['ipopt_statuses']}); build "
+                         f"{nm['build_seconds']:.1f} s; final hover offset {nm.get('final_offset_ft', float('nan')):.2f} ft")
+    if any(k in by for k in NMPC_VARIANTS):
+        notes.append("NMPC: terminal weight = SDRE P at the previous plan's predicted end state; yaw error unwrapped "
+                     "once per solve; hard control bounds (no R_sat term needed); IPOPT options in each row")
     notes.append("update_*_ms: MPNC/pure-net/shooting one training update (every 5 samples); NMPC one solve "
                  "incl. targets + P (every sample); SDRE rows per-sample control time. ratio: python-control "
                  "loop wall / mpnc_jax SDRE flight wall (compile excluded from both)")
-    columns = ["row", "method", "impl", "samples", "cost", "crashed", "crash_time_s", "crash_reason",
-               "update_median_ms", "update_p95_ms", "updates", "compute_per_sample_ms", "wall_seconds",
+    columns = ["row", "method", "impl", "model", "state_seen", "samples", "cost", "crashed", "crash_time_s",
+               "crash_reason", "final_offset_ft", "hold_offset_mean_ft", "update_median_ms", "update_p95_ms",
+               "updates", "flight_compute_s", "compute_per_sample_ms", "wall_seconds",
                "compile_seconds", "ratio", "status"]
     return {"rows": rows, "columns": columns, "notes": notes}

@@ -219,7 +219,8 @@ def test_casadi_nmpc_solution_is_consistent(casadi_model):
     u0, info = nmpc.solve(x0, T, P)
     assert info["success"], info["status"]
     X, U = info["X"], info["U"]
-    F = nc.rk4_map(nc.casadi_dynamics(params, B_r), dt)
+    assert nmpc.model == "trim"   # the default: rotor force frozen at the trim force of trim_attitude
+    F = nc.rk4_map(nc.casadi_dynamics(params, B_r, plant.trim_attitude), dt)
     for j in range(N):
         np.testing.assert_allclose(np.asarray(F(X[j], U[j])).ravel(), X[j + 1], atol=1e-7)
     assert np.all(np.abs(U + plant.u_trim) <= lim + 1e-8)
@@ -249,3 +250,133 @@ def test_casadi_nmpc_check_scenario_refuses_other_plants(pendulum_sc):
 
     with pytest.raises(ValueError, match="helicopter"):
         nmpc_casadi.check_scenario(pendulum_sc)
+
+
+# --------------------------------------------------------------------------- consistent NMPC model (issue 13)
+
+THETA_T, PHI_T = np.deg2rad(4.49), np.deg2rad(-2.18)   # the helicopter's hover-trim attitude
+
+
+def _nmpc_plant(params, B_r, trim_attitude=(THETA_T, PHI_T)):
+    lim = np.deg2rad([20.0, 20.0, 20.0, 45.0])
+    return types.SimpleNamespace(params=params, B_r=B_r, dt=0.097, u_trim=np.deg2rad([15.0, 0.0, 0.0, 40.0]),
+                                 u_min=-lim, u_max=lim, trim_attitude=np.asarray(trim_attitude))
+
+
+def test_trim_model_is_drift6_plus_the_trim_force(casadi_model):
+    """Independent reference: drift6 (level balance) plus the constant specific-force difference
+    g (sin th_t, -cos th_t sin ph_t, 1 - cos th_t cos ph_t) on the u, v, w rows, written here."""
+    params, _, nc = casadi_model
+    f = nc.casadi_drift(params, (THETA_T, PHI_T))
+    g = float(params.g)
+    delta = np.zeros(12)
+    delta[design.IU] = g * np.sin(THETA_T)
+    delta[design.IV] = -g * np.cos(THETA_T) * np.sin(PHI_T)
+    delta[design.IW] = g * (1.0 - np.cos(THETA_T) * np.cos(PHI_T))
+    for x in _random_states(10, seed=7):
+        ref = np.asarray(design.drift6(params, jnp.asarray(x))) + delta
+        np.testing.assert_allclose(np.asarray(f(x)).ravel(), ref, rtol=1e-12, atol=1e-10)
+
+
+def test_nmpc_model_has_the_trim_as_equilibrium(casadi_model):
+    """At x_trim, u = 0 the consistent model predicts no acceleration; the level model predicts
+    -g sin th_t forward and g cos th_t sin ph_t lateral (about -2.5 and -1.2 ft/s^2: issue 13)."""
+    params, B_r, nc = casadi_model
+    plant = _nmpc_plant(params, B_r)
+    trim_m = nc.CasadiNMPC(plant, CostWeights.create(jnp.eye(12), jnp.eye(4)), horizon=3)
+    xt = trim_m.x_trim
+    assert xt[design.ITHETA] == THETA_T and xt[design.IPHI] == PHI_T
+    assert np.max(np.abs(trim_m.derivative(xt))) < 1e-9
+    assert np.max(np.abs(trim_m.predict(xt, np.zeros(4)) - xt)) < 1e-9
+    level = nc.CasadiNMPC(plant, CostWeights.create(jnp.eye(12), jnp.eye(4)), horizon=3, model="level")
+    xd = level.derivative(xt)
+    g = float(params.g)
+    np.testing.assert_allclose(xd[design.IU], -g * np.sin(THETA_T), rtol=1e-12)
+    np.testing.assert_allclose(xd[design.IV], g * np.cos(THETA_T) * np.sin(PHI_T), rtol=1e-12)
+    assert xd[design.IU] < -2.4 and xd[design.IV] < -1.1
+
+
+def _hover_solve(nmpc, x0, N):
+    """Solve holding hover at the origin, heading 0, from ``x0``; terminal weight 10 Q."""
+    return nmpc.solve(x0, np.zeros((N + 1, 7)), np.diag(10.0 / X_SCALE ** 2))
+
+
+def test_nmpc_at_exact_trim_commands_no_deviation(casadi_model):
+    """Zero error at the trim: the consistent NMPC commands ~0; the level model does not
+    (so this test can fail: the former model commands degrees of cyclic)."""
+    params, B_r, nc = casadi_model
+    plant = _nmpc_plant(params, B_r)
+    w = CostWeights.create(jnp.diag(jnp.asarray(1.0 / X_SCALE ** 2)), jnp.eye(4) * 10.0)
+    N = 8
+    for model, expect_zero in (("trim", True), ("level", False)):
+        nmpc = nc.CasadiNMPC(plant, w, horizon=N, model=model, max_iter=200, max_cpu_time=30.0, tol=1e-10)
+        u0, info = _hover_solve(nmpc, nmpc.x_trim, N)
+        assert info["success"], info["status"]
+        if expect_zero:
+            assert np.max(np.abs(info["U"])) < 1e-7, info["U"]
+            assert np.max(np.abs(info["X"] - nmpc.x_trim)) < 1e-7
+            assert info["cost"] < 1e-12
+        else:
+            assert np.max(np.abs(u0)) > np.deg2rad(0.1), np.rad2deg(u0)
+
+
+def test_nmpc_correction_enters_the_model(casadi_model):
+    """The affine correction c + Dx (x - x_lin) + Du (u - u_lin): the NLP's one-step map equals an
+    independent JAX RK4 of drift + B_r u + correction."""
+    params, B_r, nc = casadi_model
+    plant = _nmpc_plant(params, B_r)
+    nmpc = nc.CasadiNMPC(plant, CostWeights.create(jnp.eye(12), jnp.eye(4)), horizon=3)
+    rng = np.random.default_rng(11)
+    c, Dx, Du = rng.normal(size=12), rng.normal(size=(12, 12)) * 0.1, rng.normal(size=(12, 4))
+    xl, ul = _random_states(1, seed=9)[0] * 0.1, rng.normal(size=4) * 0.01
+    a_r = jnp.asarray(nc.trim_specific_force(params, (THETA_T, PHI_T)) - nc.trim_specific_force(params, (0, 0)))
+    delta = jnp.zeros(12).at[design.IU].set(a_r[0]).at[design.IV].set(a_r[1]).at[design.IW].set(a_r[2])
+
+    def fj(x, u):
+        return (design.drift6(params, x) + delta + jnp.asarray(B_r) @ u + c + Dx @ (x - xl) + Du @ (u - ul))
+
+    x, u = jnp.asarray(xl + 0.05 * rng.normal(size=12)), jnp.asarray(ul + 0.01 * rng.normal(size=4))
+    h = 0.097
+    k1 = fj(x, u)
+    k2 = fj(x + 0.5 * h * k1, u)
+    k3 = fj(x + 0.5 * h * k2, u)
+    k4 = fj(x + h * k3, u)
+    ref = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    got = nmpc.predict(np.asarray(x), np.asarray(u), (c, Dx, Du, xl, ul))
+    np.testing.assert_allclose(got, np.asarray(ref), rtol=1e-11, atol=1e-9)
+    # the Jacobians the truth-linearization variant uses: central differences of the model
+    f0, A, B = nmpc.jacobians(np.asarray(x), np.asarray(u))
+    np.testing.assert_allclose(B, B_r, rtol=1e-12, atol=1e-12)
+    e = 1e-6
+    fd = np.stack([(nmpc.derivative(np.asarray(x) + e * d, np.asarray(u)) - nmpc.derivative(np.asarray(x) - e * d,
+                    np.asarray(u))) / (2 * e) for d in np.eye(12)], axis=1)
+    np.testing.assert_allclose(A, fd, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="correction shapes"):
+        nmpc.predict(np.asarray(x), np.asarray(u), (c, Dx, Du[:, :3], xl, ul))
+    with pytest.raises(ValueError, match="model must be one of"):
+        nc.CasadiNMPC(plant, CostWeights.create(jnp.eye(12), jnp.eye(4)), horizon=3, model="trimmed")
+
+
+def test_nmpc_dual_warm_start_shifts_the_multipliers_and_saves_iterations(casadi_model):
+    """Receding horizon on a time-invariant hover problem: after one solve, the next from the
+    plan's second node with the shifted primal + dual warm start needs no more IPOPT iterations
+    than the primal-only warm start, and both reach the same optimum."""
+    params, B_r, nc = casadi_model
+    plant = _nmpc_plant(params, B_r)
+    w = CostWeights.create(jnp.diag(jnp.asarray(1.0 / X_SCALE ** 2)), jnp.eye(4) * 10.0)
+    N = 10
+    x0 = np.zeros(12)
+    x0[design.ITHETA], x0[design.IPHI] = THETA_T, PHI_T
+    x0[design.IX], x0[design.IU] = 6.0, 2.0
+    out = {}
+    for dual in (True, False):
+        nmpc = nc.CasadiNMPC(plant, w, horizon=N, max_iter=200, max_cpu_time=30.0, tol=1e-8, warm_start_dual=dual)
+        _, info1 = _hover_solve(nmpc, x0, N)
+        assert info1["success"]
+        assert nmpc._lam_g.shape == (12 * (N + 1),) and nmpc._lam_x.shape == (12 * (N + 1) + 4 * N,)
+        _, info2 = _hover_solve(nmpc, info1["X"][1], N)
+        assert info2["success"], info2["status"]
+        out[dual] = info2
+    assert out[True]["iterations"] <= out[False]["iterations"], (out[True]["iterations"], out[False]["iterations"])
+    np.testing.assert_allclose(out[True]["cost"], out[False]["cost"], rtol=1e-5)
+    np.testing.assert_allclose(out[True]["U"], out[False]["U"], atol=1e-5)

@@ -402,7 +402,8 @@ class CasadiNMPC:
 
         Returns ``(u0 (4,), info)``: the first control deviation of the solution and
         ``{"success", "status", "iterations", "seconds", "cost", "X" (N + 1, 12),
-        "U" (N, 4)}`` (``seconds``: wall time of the IPOPT call; ``X, U`` the returned
+        "U" (N, 4), "cpu_seconds"}`` (``seconds``: wall time of the IPOPT call, ``cpu_seconds`` the
+        process CPU time it took (less sensitive to other load on the machine); ``X, U`` the returned
         iterate, or the warm start where IPOPT returned non-finite values).
         """
         x0 = np.asarray(x0, dtype=float)
@@ -425,9 +426,9 @@ class CasadiNMPC:
             args["lam_x0"] = self._shift(self._lam_x)
             lg = self._lam_g.reshape(self.N + 1, self.nx)
             args["lam_g0"] = np.concatenate([lg[1:], lg[-1:]]).ravel()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sol = self._solver(**args)
-        seconds = time.perf_counter() - t0
+        seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
         st = self._solver.stats()
         w = np.asarray(sol["x"]).ravel()
         lam_x = np.asarray(sol["lam_x"]).ravel()
@@ -439,7 +440,7 @@ class CasadiNMPC:
                 self._lam_x, self._lam_g = lam_x, lam_g
         X, U = self._unpack(w if finite else w0)
         info = {"success": bool(st.get("success", False)) and finite, "status": str(st.get("return_status", "")),
-                "iterations": int(st.get("iter_count", -1)), "seconds": seconds,
+                "iterations": int(st.get("iter_count", -1)), "seconds": seconds, "cpu_seconds": cpu_seconds,
                 "cost": float(sol["f"]) if finite else float("nan"), "X": X, "U": U}
         return np.clip(U[0], self._lbw[self._n_xvars:self._n_xvars + self.nu],
                        self._ubw[self._n_xvars:self._n_xvars + self.nu]), info
