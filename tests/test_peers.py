@@ -380,3 +380,51 @@ def test_nmpc_dual_warm_start_shifts_the_multipliers_and_saves_iterations(casadi
     assert out[True]["iterations"] <= out[False]["iterations"], (out[True]["iterations"], out[False]["iterations"])
     np.testing.assert_allclose(out[True]["cost"], out[False]["cost"], rtol=1e-5)
     np.testing.assert_allclose(out[True]["U"], out[False]["U"], atol=1e-5)
+
+
+def test_truth_quasi_steady_matches_settled_fast_states(params, hover):
+    """The truth-linearization variant's ``f``: at a truth state whose rotor/inflow/servo states are
+    off their equilibrium, ``f_s - A_sf A_ff^-1 f_f`` equals (to second order in the offset) the
+    slow derivative after the fast states are settled by Newton with the slow ones held
+    (independent reference); at the hover trim it is ~0, and the trim attitude matches the
+    NMPC's trim force (the model's equilibrium is the truth plant's)."""
+    from benchmarks.peers import truth_quasi_steady
+    from mpnc_jax.systems.helicopter import truth
+    from mpnc_jax.systems.helicopter.linearize import deriv_and_jacobians, fast_indices
+
+    tq = truth_quasi_steady(params)
+    f0, A0, B0 = (np.asarray(a) for a in tq(hover.s, hover.c))
+    assert np.max(np.abs(f0)) < 1e-6
+    fast = np.asarray(fast_indices(params))
+    deriv = jax.jit(lambda s: truth.deriv(params, s, hover.c))
+    rng = np.random.default_rng(12)
+    d_slow = rng.normal(size=6) * np.array([1.0, 0.5, 0.5, 0.02, 0.02, 0.02])
+    d_fast = rng.normal(size=fast.size) * 1e-3
+
+    def errors(scale):
+        s = np.asarray(hover.s).copy()
+        s[:6] += scale * d_slow
+        s[fast] += scale * d_fast
+        f = np.asarray(tq(jnp.asarray(s), hover.c)[0])
+        settled = s.copy()
+        for _ in range(8):   # Newton on the fast rows, slow states held
+            _, J, _ = deriv_and_jacobians(params, jnp.asarray(settled), hover.c)
+            settled[fast] -= np.linalg.solve(np.asarray(J)[np.ix_(fast, fast)], np.asarray(deriv(settled))[fast])
+        assert np.max(np.abs(np.asarray(deriv(settled))[fast])) < 1e-9
+        ref = np.asarray(deriv(settled))[design.TRUTH_TO_CONTROLLER]
+        raw = np.asarray(deriv(s))[design.TRUTH_TO_CONTROLLER]
+        return np.max(np.abs(f - ref)), np.max(np.abs(raw - ref))
+
+    e1, raw1 = errors(1.0)
+    e4, raw4 = errors(0.25)
+    # the residualized estimate is exact to first order: its error falls as the square of the offset
+    assert e4 < e1 / 8.0, (e1, e4)
+    # and it beats the raw (un-residualized) slow derivative by far (so the test can fail)
+    assert e4 < 0.05 * raw4, (e4, raw4)
+    # the trim attitude of the truth is the one the NMPC's trim force balances
+    pytest.importorskip("casadi")
+    from mpnc_jax.systems.helicopter import nmpc_casadi as nc
+
+    drift = nc.casadi_drift(params, (float(hover.s[7]), float(hover.s[6])))
+    x_trim = np.asarray(hover.s)[design.TRUTH_TO_CONTROLLER]
+    assert np.max(np.abs(np.asarray(drift(x_trim)).ravel())) < 1e-9
