@@ -612,7 +612,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("sdre-jax"):
-        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **SDRE_INFO, **base, "update": 1, "epochs": 0},
+        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **SDRE_INFO, **base, "update": 1,
+                         "epochs": 0},
             sdre_jax)
 
     def sdre_control():
@@ -678,7 +679,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("pure-net"):
-        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 1.0}, pure_net)
+        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base,
+                         "alpha": 1.0}, pure_net)
 
     # the paper's rates were chosen with the SDRE term in the loop; without it the first
     # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
@@ -690,7 +692,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
-        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base,
+        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax",
+                              **TRUTH_ROLLOUT_INFO, **base,
                               "alpha": 1.0, "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
 
     def shooting():
@@ -700,7 +703,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("shooting"):
-        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base}, shooting)
+        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base},
+            shooting)
 
     def shooting_exact():
         ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=Exact(),
@@ -709,7 +713,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if only is not None and "shooting-exact" in only:   # opt-in: long compile
-        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base}, shooting_exact)
+        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO,
+                               **base}, shooting_exact)
     store.close()
 
     by = {r["row"]: r for r in rows}
@@ -733,7 +738,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
             notes.append(f"{key}: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 "
                          f"per solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of "
                          f"{nm['updates']} solves not successful (statuses {nm['ipopt_statuses']}); build "
-                         f"{nm['build_seconds']:.1f} s; final hover offset {nm.get('final_offset_ft', float('nan')):.2f} ft")
+                         f"{nm['build_seconds']:.1f} s; final hover offset "
+                         f"{nm.get('final_offset_ft', float('nan')):.2f} ft")
     if any(k in by for k in NMPC_VARIANTS):
         notes.append("NMPC: terminal weight = SDRE P at the previous plan's predicted end state; yaw error unwrapped "
                      "once per solve; hard control bounds (no R_sat term needed); IPOPT options in each row")
