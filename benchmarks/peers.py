@@ -254,6 +254,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
     out["dlqr_seconds"] = statistics.median(stats["dlqr"])
     out["dlqr_fraction"] = float(np.sum(stats["dlqr"]) / out["wall_seconds"])
     out["dlqr_failures"] = stats["failures"]
+    out.update(_hover_offsets(out["e"], sc.task, float(sc.model.dt)))
     if reference is not None:
         recs = getattr(reference, "records", reference)
         m = min(n_compare, out["x"].shape[0], int(np.sum(np.asarray(recs.scored))))
