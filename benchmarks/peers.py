@@ -11,10 +11,17 @@ the 20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epoc
   mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
 * ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
   with the chunked driver (per-update latency);
-* ``nmpc casadi``: :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT,
-  multiple shooting on the 6DOF design model, horizon 25, solved every sample, warm
-  started) flown closed loop on the truth plant from a Python loop (helicopter only:
-  another system gets a row ``skipped: helicopter only``);
+* ``nmpc``, ``nmpc-offset-free``, ``nmpc-truth-lin`` (:data:`NMPC_VARIANTS`):
+  :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT, multiple
+  shooting on the 12-state rigid body with the rotor force frozen at the hover-trim
+  force, so the trim is an equilibrium; horizon 25, solved every sample, primal and
+  dual warm start, terminal weight the SDRE ``P`` at the plan's predicted end state):
+  nominal; with an integrating acceleration-bias estimate (offset-free); and with an
+  affine correction from the truth plant's quasi-steady linearization at the measured
+  full truth state every solve (given truth information, as MPNC is). Flown closed loop
+  on the truth plant from a Python loop (helicopter only: another system gets rows
+  ``skipped: helicopter only``). ``nmpc-level`` (only when named in ``--only``) is the
+  former, inconsistent model (issue 13);
 * ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control);
 * ``shooting``: :class:`mpnc_jax.baselines.shooting.ShootingMPC` (control sequence
   optimized directly, level-1 SDC gradient, same horizon / update / epochs and
@@ -26,7 +33,12 @@ jitted); a crash ends scoring as in :func:`mpnc_jax.flight.fly`. ``update_*_ms``
 the wall time of one controller update (MPNC / shooting: one ``plan`` = training
 over the horizon, every 5 samples; NMPC: one solve incl. targets and terminal
 weight, every sample; SDRE: one gain + control, every sample);
-``compute_per_sample_ms`` = flight wall time / samples flown (compile excluded).
+``compute_per_sample_ms`` = flight wall time / samples flown (compile excluded);
+``flight_compute_s``: toolkit rows the flight's wall time (truth steps included), loop
+rows the summed policy time (the truth steps excluded). Each row names the ``model``
+its controller predicts with and the ``state_seen``; ``final_offset_ft`` /
+``hold_offset_mean_ft`` are the position error at the last sample and over the final
+hold.
 A missing peer package is reported as a skipped row, never a crash.
 """
 from __future__ import annotations
@@ -171,6 +183,7 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
         "per_step_p95_seconds": float(np.percentile(per_sample, 95)),
         "policy_seconds": statistics.median(per_policy),
         "policy_p95_seconds": float(np.percentile(per_policy, 95)),
+        "policy_total_seconds": float(np.sum(per_policy)),
         "x": np.stack(xs),
         "e": np.stack(es),
         "u": np.stack(us),
@@ -241,6 +254,7 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
     out["dlqr_seconds"] = statistics.median(stats["dlqr"])
     out["dlqr_fraction"] = float(np.sum(stats["dlqr"]) / out["wall_seconds"])
     out["dlqr_failures"] = stats["failures"]
+    out.update(_hover_offsets(out["e"], sc.task, float(sc.model.dt)))
     if reference is not None:
         recs = getattr(reference, "records", reference)
         m = min(n_compare, out["x"].shape[0], int(np.sum(np.asarray(recs.scored))))
@@ -255,48 +269,165 @@ def python_control_sdre_flight(sc, n_steps: int | None = None, *, reference=None
 
 # --------------------------------------------------------------------------- NMPC peer
 
+#: Which model and which state the toolkit rows' controllers see (issue 13: every row says so).
+SDRE_INFO = dict(model="12-state SDC design model (Phi(x), Gamma), level attitude balance",
+                 state_seen="measured 12-state controller vector")
+TRUTH_ROLLOUT_INFO = dict(model="26-state truth plant in the forward rollout (gradient through the 12-state "
+                                "SDC design model, level 1-3)",
+                          state_seen="full 26-state truth state (rollout start)")
+
+#: The NMPC variants of the benchmark: row key -> (flight options, what the controller's model
+#: is, what state it sees). ``nmpc-level`` is the former (issue 13) model, opt-in only.
+NMPC_VARIANTS = {
+    "nmpc": (dict(model="trim"),
+             "12-state 6DOF rigid body, rotor force frozen at the hover-trim force + quasi-steady B_r u "
+             "(trim is an equilibrium)"),
+    "nmpc-offset-free": (dict(model="trim", offset_free=True),
+                         "as nmpc + constant acceleration-bias estimate over the horizon (one-step prediction "
+                         "error of the model, integrated with gain OFFSET_FREE_GAIN)"),
+    "nmpc-truth-lin": (dict(model="trim", truth_lin=True),
+                       "as nmpc + affine correction re-linearized every solve from the 26-state truth plant's "
+                       "quasi-steady Jacobians at the measured full truth state and the last command "
+                       "(TRUTH INFORMATION, as MPNC has)"),
+    "nmpc-level": (dict(model="level"),
+                   "12-state 6DOF design model, rotor force frozen at (0, 0, -mg) (level equilibrium; the "
+                   "issue-13 model, inconsistent with the trim-attitude reference)"),
+}
+#: What each NMPC variant's controller observes.
+NMPC_STATE_SEEN = {"nmpc": "measured 12-state controller vector",
+                   "nmpc-offset-free": "measured 12-state controller vector (+ its own bias estimate)",
+                   "nmpc-truth-lin": "measured 12-state controller vector + full 26-state truth state "
+                                     "(for the truth Jacobians)",
+                   "nmpc-level": "measured 12-state controller vector"}
+#: Gain of the offset-free bias estimator: per sample, ``d += OFFSET_FREE_GAIN * (x - x_pred) / dt`` on
+#: the six velocity/rate rows (an integrating estimator; 1 would take the whole last error).
+OFFSET_FREE_GAIN = 0.3
+#: Rows of the controller vector the bias ``d`` acts on: u, w, q, v, p, r (accelerations).
+BIAS_ROWS = np.array([0, 1, 2, 4, 5, 7])
+
+
+def truth_quasi_steady(params):
+    """Jitted ``(s (26,), c (4,)) -> (f (12,), A (12, 12), B (12, 4))``: the truth plant's rigid-body
+    derivative and Jacobians with rotor, inflow and servo states residualized at state ``s`` and
+    absolute command ``c`` (rad), in controller order.
+
+    ``A, B`` as :func:`mpnc_jax.systems.helicopter.design.residualize`; ``f = f_s - A_sf A_ff^-1 f_f``,
+    the slow derivative once the fast states settle to first order (holding the slow ones), i.e.
+    the quasi-steady value at ``s``. Units of the controller vector per second.
+    """
+    from mpnc_jax.linalg.solve import gj_solve
+    from mpnc_jax.systems.helicopter.design import TRUTH_TO_CONTROLLER, residualize
+    from mpnc_jax.systems.helicopter.linearize import deriv_and_jacobians, fast_indices
+
+    slow = np.arange(12)
+    fast = np.asarray(fast_indices(params))
+    perm = np.asarray(TRUTH_TO_CONTROLLER)
+
+    @jax.jit
+    def fn(s, c):
+        d, A, B = deriv_and_jacobians(params, s, c)
+        A_r, B_r = residualize(A, B, slow, fast)
+        f = d[slow] - A[np.ix_(slow, fast)] @ gj_solve(A[np.ix_(fast, fast)], d[fast][:, None])[:, 0]
+        return f[perm], A_r[np.ix_(perm, perm)], B_r[perm]
+
+    return fn
+
+
+def _hover_offsets(e: np.ndarray, task, dt: float) -> dict:
+    """Final-hover position offsets (ft) from tracking errors ``e (n, 12)``: at the last scored
+    sample and the mean over the path's final hold (``task.path.hold`` s, or the last 4 s)."""
+    if task.position_index is None or e.shape[0] == 0:
+        return {}
+    pe = np.linalg.norm(np.asarray(e)[:, np.asarray(task.position_index)], axis=1)
+    hold = float(getattr(getattr(task, "path", None), "hold", 4.0))
+    m = max(1, min(pe.size, int(round(hold / dt))))
+    return {"final_offset_ft": float(pe[-1]), "hold_offset_mean_ft": float(pe[-m:].mean())}
+
 
 def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max_iter: int = 30,
-                       max_cpu_time: float | None = None, substeps: int = 1) -> dict:
+                       max_cpu_time: float | None = None, substeps: int = 1, model: str = "trim",
+                       offset_free: bool = False, truth_lin: bool = False, gain: float = OFFSET_FREE_GAIN,
+                       warm_start_dual: bool = True, ipopt_options: dict | None = None) -> dict:
     """CasADi/IPOPT NMPC (:class:`CasadiNMPC`) flown closed loop on the truth plant.
 
     ``max_cpu_time`` defaults to the sample time (0.097 s: the real-time budget of a
     per-sample update; IPOPT measures CPU time of the process). Solved every sample
-    from the measured controller state with the target rows of
-    samples ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution
-    at the measured state (the scenario's SDRE design object, jitted). Returns the
-    :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
+    from the measured controller state with the target rows of samples
+    ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution (the
+    scenario's SDRE design object, jitted) at the state the previous plan predicts at the
+    horizon's end (:meth:`CasadiNMPC.terminal_state_guess`; first solve: the measured state
+    with the heading of the target at ``k + horizon``).
+
+    Variants: ``model`` (``"trim"`` consistent, ``"level"`` the former model);
+    ``offset_free``: an acceleration bias ``d (12,)`` (non-zero on :data:`BIAS_ROWS`) is
+    estimated from the model's one-step prediction error, ``d += gain (x_k - x_pred_k) / dt``
+    (``x_pred_k`` = the corrected model's prediction from ``x_{k-1}, u_{k-1}``), and passed as
+    the constant ``c`` of the correction over the horizon; ``truth_lin``: every solve gets the
+    affine correction that makes the model's value and Jacobians at ``(x_k, u_{k-1})`` equal the
+    truth plant's quasi-steady ones (:func:`truth_quasi_steady` at the full truth state; the
+    controller is given truth information). Both may be combined (the bias then corrects the
+    truth-linearized model).
+
+    Returns the :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
     ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
-    (solves not reporting success) and ``statuses`` (count per IPOPT return status).
-    Raises ImportError when casadi is not installed and ValueError for a scenario the
-    NMPC cannot model (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the
-    helicopter only).
+    (solves not reporting success), ``statuses`` (count per IPOPT return status),
+    ``ipopt_options`` and ``build_seconds``. Raises ImportError when casadi is not installed
+    and ValueError for a scenario the NMPC cannot model
+    (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the helicopter only).
     """
-    from mpnc_jax.systems.helicopter.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
     from mpnc_jax.scenario import sdre_design
+    from mpnc_jax.systems.helicopter.design import IPSI
+    from mpnc_jax.systems.helicopter.nmpc_casadi import CasadiNMPC, check_scenario, target_rows
 
     check_scenario(sc)
+    if not (np.isfinite(gain) and 0.0 < gain <= 1.0):
+        raise ValueError(f"casadi_nmpc_flight: gain must be in (0, 1], got {gain!r}")
     n = sc.n_steps if n_steps is None else int(n_steps)
     max_cpu_time = float(sc.model.dt) if max_cpu_time is None else float(max_cpu_time)
     t0 = time.perf_counter()
     nmpc = CasadiNMPC(sc.model, sc.weights, horizon=horizon, max_iter=max_iter, max_cpu_time=max_cpu_time,
-                      substeps=substeps)
+                      substeps=substeps, model=model, warm_start_dual=warm_start_dual, ipopt_options=ipopt_options)
     build_s = time.perf_counter() - t0
-    N = int(horizon)
+    N, nx, nu = int(horizon), nmpc.nx, nmpc.nu
+    dt = float(sc.model.dt)
     targets = jax.jit(lambda k: target_rows(sc.task, k, N))
     design = sdre_design(sc)
     P_of = jax.jit(lambda x: design.gain(sc.model.sdc, x).P)
+    tq = truth_quasi_steady(sc.truth.params) if truth_lin else None
+    u_trim = np.asarray(sc.model.u_trim, dtype=float)
+    mem = {"x": None, "u": np.zeros(nu), "corr": None, "d": np.zeros(nx)}
 
     def policy(s, x, e, k):
         T = np.asarray(targets(k))
-        P = np.asarray(P_of(jnp.asarray(x)))
-        return nmpc.solve(x, T, P)
+        xN = nmpc.terminal_state_guess()
+        if xN is None:
+            xN = x.copy()
+            xN[IPSI] = T[-1, 6]
+        P = np.asarray(P_of(jnp.asarray(xN)))
+        u_prev = mem["u"]
+        c, Dx, Du = np.zeros(nx), np.zeros((nx, nx)), np.zeros((nx, nu))
+        if truth_lin:
+            f_t, A_t, B_t = (np.asarray(a) for a in tq(s, jnp.asarray(u_trim + u_prev)))
+            f_m, A_m, B_m = nmpc.jacobians(x, u_prev)
+            c, Dx, Du = f_t - f_m, A_t - A_m, B_t - B_m
+        if offset_free:
+            if mem["x"] is not None:
+                x_pred = nmpc.predict(mem["x"], u_prev, mem["corr"])
+                mem["d"][BIAS_ROWS] += gain * (x - x_pred)[BIAS_ROWS] / dt
+            c = c + mem["d"]
+        corr = (c, Dx, Du, x, u_prev) if (truth_lin or offset_free) else None
+        u, info = nmpc.solve(x, T, P, corr)
+        mem.update(x=x, u=u, corr=corr)
+        info["bias"] = mem["d"].copy() if offset_free else None
+        return u, info
 
     x0 = np.asarray(sc.x0)
 
     def warmup():
         jax.block_until_ready(targets(0))
         jax.block_until_ready(P_of(jnp.asarray(x0)))
+        if tq is not None:
+            jax.block_until_ready(tq(sc.s0, jnp.asarray(u_trim)))
 
     out = python_loop_flight(sc, policy, n, warmup=warmup)
     infos = out.pop("infos")
@@ -304,10 +435,17 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     statuses: dict[str, int] = {}
     for i in infos:
         statuses[i["status"]] = statuses.get(i["status"], 0) + 1
+    cpus = [i["cpu_seconds"] for i in infos]
+    out.update(solve_cpu_seconds=statistics.median(cpus), solve_cpu_p95_seconds=float(np.percentile(cpus, 95)))
     out.update(build_seconds=build_s, solve_seconds=statistics.median(secs),
-               solve_p95_seconds=float(np.percentile(secs, 95)),
+               solve_p95_seconds=float(np.percentile(secs, 95)), solve_total_seconds=float(np.sum(secs)),
                iterations_median=float(np.median([i["iterations"] for i in infos])),
-               failures=int(sum(not i["success"] for i in infos)), statuses=statuses)
+               iterations_p95=float(np.percentile([i["iterations"] for i in infos], 95)),
+               failures=int(sum(not i["success"] for i in infos)), statuses=statuses,
+               ipopt_options=dict(nmpc.ipopt_options))
+    if offset_free:
+        out["bias_final"] = infos[-1]["bias"]
+    out.update(_hover_offsets(out["e"], sc.task, dt))
     return out
 
 
@@ -350,6 +488,9 @@ def toolkit_flight(sc, controller, n_steps: int, *, chunked: bool, key=None) -> 
     out["wall_seconds"] = res.wall_seconds
     out["compile_seconds"] = res.compile_seconds
     out["compute_per_sample_ms"] = 1e3 * res.wall_seconds / n_steps
+    out["flight_compute_s"] = res.wall_seconds   # whole flight incl. the truth steps, compile excluded
+    scored = np.asarray(res.records.scored, dtype=bool)
+    out.update(_hover_offsets(np.asarray(res.records.e)[scored], sc.task, float(sc.model.dt)))
     if res.update_seconds is not None:
         lat = np.asarray(res.update_seconds)
         out["update_median_ms"] = 1e3 * float(np.median(lat))
@@ -380,6 +521,10 @@ def _loop_row(r: dict, task) -> dict:
     row["update_median_ms"] = 1e3 * r["policy_seconds"]
     row["update_p95_ms"] = 1e3 * r["policy_p95_seconds"]
     row["updates"] = r["scored_steps"]
+    row["flight_compute_s"] = r["policy_total_seconds"]
+    for k in ("final_offset_ft", "hold_offset_mean_ft"):
+        if k in r:
+            row[k] = r[k]
     return row
 
 
@@ -405,7 +550,8 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
                     help=f"samples to fly (default: the whole path; quick {QUICK_STEPS})")
     ap.add_argument("--epochs", type=int, default=None, help=f"MPNC epochs (default 10; quick {QUICK_EPOCHS})")
     ap.add_argument("--only", default=None, help="comma list of row keys: sdre-jax, sdre-control, mpnc, nmpc, "
-                    "pure-net, pure-net-slow, shooting, shooting-exact (default: all but the last)")
+                    "nmpc-offset-free, nmpc-truth-lin, nmpc-level, pure-net, pure-net-slow, shooting, "
+                    "shooting-exact (default: all but nmpc-level and shooting-exact)")
     return ap
 
 
@@ -467,7 +613,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("sdre-jax"):
-        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **base, "update": 1, "epochs": 0},
+        add("sdre-jax", {"method": "SDRE", "impl": "mpnc_jax (jit lax.scan)", **SDRE_INFO, **base, "update": 1,
+                         "epochs": 0},
             sdre_jax)
 
     def sdre_control():
@@ -482,7 +629,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return row
 
     if want("sdre-control"):
-        add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **base, "update": 1,
+        add("sdre-control", {"method": "SDRE", "impl": "python-control dlqr loop", **SDRE_INFO, **base, "update": 1,
                              "epochs": 0}, sdre_control, needs="control")
 
     # ---- MPNC level 3, paper settings (the plant package's optimizer: an Optimizer value,
@@ -492,22 +639,40 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("mpnc"):
-        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **base, "alpha": 0.7}, mpnc)
+        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 0.7}, mpnc)
 
-    # ---- CasADi NMPC
-    def nmpc():
-        r = casadi_nmpc_flight(sc, n, horizon=25)
-        row = _loop_row(r, sc.task)
-        row.update({k: r[k] for k in ("build_seconds", "iterations_median", "failures")})
-        row["solve_median_ms"] = 1e3 * r["solve_seconds"]
-        row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
-        row["ipopt_statuses"] = r["statuses"]
-        return row
+    # ---- CasADi NMPC variants (NMPC_VARIANTS; nmpc-level, the issue-13 model, only when named)
+    nmpc_iter, nmpc_cpu = 30, dt
 
-    if want("nmpc"):
-        add("nmpc", {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting (6DOF design model)", **base,
-                     "update": 1, "epochs": 0, "ipopt_max_iter": 30, "ipopt_max_cpu_time_s": dt,
-                     "rk4_substeps": 1}, nmpc, needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
+    def nmpc_row(key):
+        def fn():
+            r = casadi_nmpc_flight(sc, n, horizon=25, max_iter=nmpc_iter, max_cpu_time=nmpc_cpu,
+                                   **NMPC_VARIANTS[key][0])
+            row = _loop_row(r, sc.task)
+            row.update({k: r[k] for k in ("build_seconds", "iterations_median", "iterations_p95", "failures",
+                                          "ipopt_options")})
+            row["solve_median_ms"] = 1e3 * r["solve_seconds"]
+            row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
+            row["solve_total_s"] = r["solve_total_seconds"]
+            row["solve_cpu_median_ms"] = 1e3 * r["solve_cpu_seconds"]
+            row["solve_cpu_p95_ms"] = 1e3 * r["solve_cpu_p95_seconds"]
+            row["ipopt_statuses"] = r["statuses"]
+            if "bias_final" in r:
+                row["bias_final"] = [float(v) for v in r["bias_final"]]
+            return row
+        return fn
+
+    for key in NMPC_VARIANTS:
+        if key == "nmpc-level" and (only is None or key not in only):
+            continue
+        if want(key):
+            add(key, {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting, RK4 (exact Hessian)",
+                      "model": NMPC_VARIANTS[key][1].replace("OFFSET_FREE_GAIN", f"{OFFSET_FREE_GAIN:g}"),
+                      "state_seen": NMPC_STATE_SEEN[key], **base, "update": 1, "epochs": 0,
+                      "terminal_cost": "SDRE P at the previous plan's predicted end state",
+                      "warm_start": "primal + dual (shifted), warm_start_init_point yes",
+                      "ipopt_max_iter": nmpc_iter, "ipopt_max_cpu_time_s": nmpc_cpu, "rk4_substeps": 1},
+                nmpc_row(key), needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
 
     # ---- ablations
     def pure_net():
@@ -515,7 +680,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("pure-net"):
-        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **base, "alpha": 1.0}, pure_net)
+        add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base,
+                         "alpha": 1.0}, pure_net)
 
     # the paper's rates were chosen with the SDRE term in the loop; without it the first
     # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
@@ -527,7 +693,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
-        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax", **base,
+        add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax",
+                              **TRUTH_ROLLOUT_INFO, **base,
                               "alpha": 1.0, "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
 
     def shooting():
@@ -537,7 +704,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if want("shooting"):
-        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **base}, shooting)
+        add("shooting", {"method": "shooting MPC (level-1 grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base},
+            shooting)
 
     def shooting_exact():
         ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=Exact(),
@@ -546,7 +714,8 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
         return r
 
     if only is not None and "shooting-exact" in only:   # opt-in: long compile
-        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **base}, shooting_exact)
+        add("shooting-exact", {"method": "shooting MPC (exact grad)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO,
+                               **base}, shooting_exact)
     store.close()
 
     by = {r["row"]: r for r in rows}
@@ -564,17 +733,22 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                      f"{'ok' if sc_row['match_ok'] else 'FAILED'}), max |du| = {sc_row['match_max_du_rad']:.2e} rad; "
                      f"dlqr {1e3 * sc_row['dlqr_seconds']:.2f} ms per call, {100 * sc_row['dlqr_fraction']:.0f}% "
                      f"of the loop, {sc_row['dlqr_failures']} fallbacks")
-    nm = by.get("nmpc", {})
-    if "solve_median_ms" in nm:
-        notes.append(f"NMPC: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 per "
-                     f"solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of {nm['updates']} "
-                     f"solves not successful (statuses {nm['ipopt_statuses']}); build {nm['build_seconds']:.1f} s. "
-                     "Terminal weight = SDRE P at the measured state; yaw error unwrapped once per solve; "
-                     "hard control bounds (no R_sat term needed)")
+    for key in NMPC_VARIANTS:
+        nm = by.get(key, {})
+        if "solve_median_ms" in nm:
+            notes.append(f"{key}: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 "
+                         f"per solve, {nm['iterations_median']:.0f} iterations median, {nm['failures']} of "
+                         f"{nm['updates']} solves not successful (statuses {nm['ipopt_statuses']}); build "
+                         f"{nm['build_seconds']:.1f} s; final hover offset "
+                         f"{nm.get('final_offset_ft', float('nan')):.2f} ft")
+    if any(k in by for k in NMPC_VARIANTS):
+        notes.append("NMPC: terminal weight = SDRE P at the previous plan's predicted end state; yaw error unwrapped "
+                     "once per solve; hard control bounds (no R_sat term needed); IPOPT options in each row")
     notes.append("update_*_ms: MPNC/pure-net/shooting one training update (every 5 samples); NMPC one solve "
                  "incl. targets + P (every sample); SDRE rows per-sample control time. ratio: python-control "
                  "loop wall / mpnc_jax SDRE flight wall (compile excluded from both)")
-    columns = ["row", "method", "impl", "samples", "cost", "crashed", "crash_time_s", "crash_reason",
-               "update_median_ms", "update_p95_ms", "updates", "compute_per_sample_ms", "wall_seconds",
+    columns = ["row", "method", "impl", "model", "state_seen", "samples", "cost", "crashed", "crash_time_s",
+               "crash_reason", "final_offset_ft", "hold_offset_mean_ft", "update_median_ms", "update_p95_ms",
+               "updates", "flight_compute_s", "compute_per_sample_ms", "wall_seconds",
                "compile_seconds", "ratio", "status"]
     return {"rows": rows, "columns": columns, "notes": notes}
