@@ -13,7 +13,10 @@ and the target previewed over samples ``k .. k + N`` (the task's desired states,
 possibly state-dependent as the helicopter's body-frame projection). The solver is
 :func:`diffilqrax.ilqr.ilqr_solver` (iLQR: Levenberg-Marquardt regularized Riccati
 backward pass, Armijo backtracking line search, KKT stopping test), not code of this
-package.
+package. Its line search is called with ``alpha_init=2`` so that the first step tried is
+the full Newton step ``alpha = 1`` (diffilqrax's default tries ``alpha = 0.5`` first,
+which halves the distance to the optimum per iteration even on a linear-quadratic
+problem; ``alpha = 1`` solves that in one iteration).
 
 Conventions and choices:
 
@@ -222,7 +225,7 @@ class ILQRController(Controller):
         system = self._system(model, task)
         (X, U, _), J, costs, converged, iters = dilqr.ilqr_solver(
             system, iLQRParams(x0=s, theta=(k, P)), U0, max_iter=self.max_iter, kkt_tol=self.kkt_tol,
-            linesearch=self.linesearch, return_info=True)
+            linesearch=self.linesearch, alpha_init=2.0, return_info=True)
         ok = jnp.isfinite(J) & jnp.all(jnp.isfinite(U))
         U = jnp.where(ok, U, U0)
         return U, X, {"cost_first": costs[0], "cost_last": J, "iters": jnp.asarray(iters, jnp.int32),
