@@ -5,7 +5,7 @@ Each benchmark is a module with ``run(quick, out, argv) -> dict`` returning
 its own, ``options(quick) -> argparse.ArgumentParser``. The dispatcher adds the
 machine info, prints a markdown table and, with ``--out``, writes JSON + CSV.
 ``python -m benchmarks NAME --help`` says what NAME measures and lists its options;
-``flight``, ``mpnc``, ``levels``, ``grid``, ``peers`` and ``montecarlo`` take ``--system NAME``
+``flight``, ``mpnc``, ``levels``, ``grid``, ``peers``, ``ilqr`` and ``montecarlo`` take ``--system NAME``
 (a system of :mod:`mpnc_jax.registry`; default helicopter).
 Register new benchmarks in ``REGISTRY`` (name -> module path).
 """
@@ -26,6 +26,7 @@ REGISTRY: dict[str, str] = {
     "peers": "benchmarks.peers",
     "startup": "benchmarks.startup",
     "distributed": "benchmarks.distributed",
+    "ilqr": "benchmarks.ilqr",
 }
 
 
