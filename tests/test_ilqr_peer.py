@@ -3,7 +3,8 @@
 * On a linear plant with a quadratic tracking cost, one solve equals the finite-horizon
   LQ tracking solution computed independently (numpy least squares over the stacked
   horizon, terminal weight from scipy's DARE).
-* A short cart-pole flight with it does not crash and costs less than the SDRE's.
+* A short cart-pole flight with it does not crash and costs less than the SDRE's; the
+  benchmark (``python -m benchmarks ilqr``) reports the same flight's cost.
 """
 import numpy as np
 import pytest
@@ -120,3 +121,13 @@ def test_cartpole_flight_beats_sdre():
     assert np.isfinite(cost) and cost < 0.8 * cost_sdre, (cost, cost_sdre)
     assert res.update_seconds.shape == (n,)   # re-solved at every sample
     assert np.all(np.asarray(res.plan_info["iters"]) >= 1)
+    # the benchmark's row of the same flight (same settings: fly's compiled programs are reused)
+    from benchmarks import ilqr as bench
+
+    rep = bench.run(quick=True, argv=["--system", "cartpole", "--steps", str(n), "--iters", "5", "--no-sdre"])
+    (row,) = rep["rows"]
+    assert row["status"] == "ok", row
+    np.testing.assert_allclose(row["cost"], cost, rtol=1e-12)
+    assert row["horizon"] == 25 and row["update"] == 1 and row["crashed"] is False
+    assert row["solve_median_ms"] > 0 and row["solve_p95_ms"] >= row["solve_median_ms"]
+    assert 1 <= row["iters_mean"] <= 5 and row["sees"].startswith("truth plant, full truth state")
