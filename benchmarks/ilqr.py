@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import time
 
 import jax
 import numpy as np
@@ -128,8 +127,9 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
             n_up = max(1, min(lat.size, -(-alive // ctrl.update_every)))   # updates while alive
             its = np.asarray(res.plan_info["iters"])[:n_up]
             conv = np.asarray(res.plan_info["converged"])[:n_up]
-            r.update({"solve_median_ms": 1e3 * float(np.median(lat)), "solve_p95_ms": 1e3 * float(np.percentile(lat, 95)),
-                      "updates": int(lat.size), "iters_median": float(np.median(its)), "iters_mean": float(np.mean(its)),
+            r.update({"solve_median_ms": 1e3 * float(np.median(lat)),
+                      "solve_p95_ms": 1e3 * float(np.percentile(lat, 95)), "updates": int(lat.size),
+                      "iters_median": float(np.median(its)), "iters_mean": float(np.mean(its)),
                       "converged_frac": float(np.mean(conv)),
                       "solves_not_finite": int(np.sum(~np.asarray(res.plan_info["ok"])[:n_up]))})
             return r

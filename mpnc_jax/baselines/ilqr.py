@@ -28,14 +28,14 @@ Conventions and choices:
 * Cost Hessian (``hessian``): ``"gauss-newton"`` (default) uses
   ``2 J_e' Q J_e`` and ``2 R + 2 J_o' R_sat J_o`` (``J_e = de/ds``, ``J_o = du_over/du``),
   positive semi-definite by construction; ``"exact"`` the full Hessian of the stage
-  cost (``jax.hessian``; includes the curvature of ``e(s)``). The dynamics enter to first
+  cost (diffilqrax's ``jacfwd(jacrev)``; includes the curvature of ``e(s)``). The dynamics enter to first
   order only (iLQR, not DDP). The terminal cost's Hessian is always exact (diffilqrax
   computes it itself).
 * Control bounds: diffilqrax has no box constraints. The bound enters softly through
   eq. 3's saturation penalty ``u_over' R_sat u_over`` and the plant's own saturation
   inside ``step``; with ``clip=True`` the applied deviation is additionally clipped to
-  the box ``[u_min, u_max] - u_trim`` (the plant responds the same; only the scored
-  overshoot penalty changes). Default ``clip=False``: what MPNC and SDRE are scored on.
+  the box ``[u_min, u_max] - u_trim`` (a plant that saturates at that box responds the
+  same; only the scored overshoot penalty changes). Default ``clip=False``: what MPNC and SDRE are scored on.
 * Warm start: the plan of the previous update shifted by the samples elapsed (last
   control repeated at the tail). At the first update (``init_guess``): the controls of
   the SDRE feedback flown on the model over the horizon (``"sdre"``, default; from
@@ -44,8 +44,8 @@ Conventions and choices:
 * Between updates ``act`` applies ``U[k - k_plan]`` open loop.
 
 Importing this module does not import diffilqrax; building the controller does (and
-diffilqrax's import turns on ``jax_enable_x64`` process-wide, which this package needs
-anyway). A solve that ends non-finite keeps the shifted warm start.
+diffilqrax's import sets ``jax_enable_x64`` to True, which this package needs anyway,
+and ``jax_disable_jit`` to False, process-wide). A solve that ends non-finite keeps the shifted warm start.
 """
 from __future__ import annotations
 
@@ -178,18 +178,17 @@ class ILQRController(Controller):
             del t, theta
             return jax.jacfwd(model.step, argnums=(0, 1))(s, u)
 
-        quad_cost = None
-        if self.hessian == "gauss-newton":
-            def quad_cost(t, s, u, theta):
-                k, _ = theta
-                Je = jax.jacfwd(err, argnums=1)(t, s, k)            # (n_x, n_state)
-                Jo = jax.jacfwd(model.u_over)(u)                    # (n_u, n_u)
-                Cxx = 2.0 * Je.T @ w.Q @ Je
-                Cuu = 2.0 * w.R + 2.0 * Jo.T @ w.R_sat @ Jo
-                Cxu = jnp.zeros((s.shape[0], u.shape[0]), s.dtype)
-                return (Cxx, Cxu), (Cxu.T, Cuu)
+        def gauss_newton(t, s, u, theta):
+            k, _ = theta
+            Je = jax.jacfwd(err, argnums=1)(t, s, k)            # (n_x, n_state)
+            Jo = jax.jacfwd(model.u_over)(u)                    # (n_u, n_u)
+            Cxx = 2.0 * Je.T @ w.Q @ Je
+            Cuu = 2.0 * w.R + 2.0 * Jo.T @ w.R_sat @ Jo
+            Cxu = jnp.zeros((s.shape[0], u.shape[0]), s.dtype)
+            return (Cxx, Cxu), (Cxu.T, Cuu)
 
         dims = ModelDims(n=model.n_state, m=model.n_u, horizon=self.horizon, dt=float(model.dt))
+        quad_cost = gauss_newton if self.hessian == "gauss-newton" else None   # None: diffilqrax's exact Hessian
         return System(cost=cost, costf=costf, dynamics=dynamics, dims=dims, lin_dyn=lin_dyn, quad_cost=quad_cost)
 
     def rollout(self, model, U, s):
