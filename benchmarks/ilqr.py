@@ -97,7 +97,13 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     del diffilqrax
     _, sc, sys_settings = load_scenario(opts.system, opts.speed)
     n = opts.steps or (min(QUICK_STEPS, sc.n_steps) if quick else sc.n_steps)
-    iters = [int(v) for v in (opts.iters or (QUICK_ITERS if quick else "10")).split(",")]
+    try:
+        iters = [int(v) for v in (opts.iters or (QUICK_ITERS if quick else "10")).split(",")]
+        ctrls = [ILQRController.for_scenario(sc, horizon=opts.horizon, update=opts.update, max_iter=it,
+                                             hessian=opts.hessian, terminal=opts.terminal, clip=opts.clip)
+                 for it in iters]
+    except ValueError as err:   # bad --iters / --update / --horizon: one line, no traceback
+        raise SystemExit(f"python -m benchmarks ilqr: error: {err}") from None
     store = RowStore(out, "ilqr")
     sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
     sees = _sees(sc)
@@ -112,9 +118,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                                                        "sees": f"design model SDC at the observed state; {sees}"},
                               sdre))
 
-    for it in iters:
-        ctrl = ILQRController.for_scenario(sc, horizon=opts.horizon, update=opts.update, max_iter=it,
-                                           hessian=opts.hessian, terminal=opts.terminal, clip=opts.clip)
+    for it, ctrl in zip(iters, ctrls):
         settings = {"row": f"ilqr it={it}", **sys_settings, "samples": n, "horizon": ctrl.horizon,
                     "update": ctrl.update_every, "max_iter": it, "kkt_tol": ctrl.kkt_tol, "hessian": ctrl.hessian,
                     "terminal": ctrl.terminal, "clip": ctrl.clip, "init_guess": ctrl.init_guess,
