@@ -82,6 +82,53 @@ def _flight(sc, controller, n, chunked):
     return row, res
 
 
+def ilqr_row(sc, ctrl, n: int) -> dict:
+    """Fly ``ctrl`` (an ILQRController) for ``n`` samples with the chunked driver; the row's measurements."""
+    r, res = _flight(sc, ctrl, n, chunked=True)
+    lat = np.asarray(res.update_seconds)
+    alive = int(r["scored_steps"]) if r["scored_steps"] is not None else n
+    n_up = max(1, min(lat.size, -(-alive // ctrl.update_every)))   # updates while alive
+    its = np.asarray(res.plan_info["iters"])[:n_up]
+    conv = np.asarray(res.plan_info["converged"])[:n_up]
+    r.update({"solve_median_ms": 1e3 * float(np.median(lat)),
+              "solve_p95_ms": 1e3 * float(np.percentile(lat, 95)), "updates": int(lat.size),
+              "iters_median": float(np.median(its)), "iters_mean": float(np.mean(its)),
+              "converged_frac": float(np.mean(conv)),
+              "solves_not_finite": int(np.sum(~np.asarray(res.plan_info["ok"])[:n_up]))})
+    return r
+
+
+#: (iterations per solve, re-solve interval) of the iLQR rows of ``python -m benchmarks pareto``.
+PARETO_SETTINGS = ((1, 5), (3, 5), (3, 1))
+
+
+def pareto_items(sc, *, steps, quick: bool, sys_key: str) -> list:
+    """``(key, settings, fn)`` rows for :mod:`benchmarks.pareto` (none without diffilqrax)."""
+    try:
+        import diffilqrax  # noqa: F401
+    except ImportError:
+        return []
+    from mpnc_jax.baselines.ilqr import ILQRController
+
+    n = sc.n_steps if steps is None else min(int(steps), sc.n_steps)
+    items = []
+    for it, upd in (PARETO_SETTINGS[:1] if quick else PARETO_SETTINGS):
+        settings = {"controller": "ilqr", "label": f"iLQR it{it} /{upd}", "max_iter": it, "update": upd,
+                    "steps": n, "sees": _sees(sc)}
+
+        def fn(it=it, upd=upd):
+            ctrl = ILQRController.for_scenario(sc, update=upd, max_iter=it)
+            r = ilqr_row(sc, ctrl, n)
+            return {"cost_mean": r["cost"], "n_seeds": 1, "n_crashed": int(bool(r["crashed"])),
+                    "compute_s": r["flight_compute_s"], "compile_s": r["compile_s"],
+                    "latency_median_ms": r["solve_median_ms"], "latency_p95_ms": r["solve_p95_ms"],
+                    "latency_kind": "per update (one iLQR solve)", "iters_median": r["iters_median"],
+                    "horizon": ctrl.horizon}
+
+        items.append((f"ilqr|it={it}|update={upd}|steps={n}|{sys_key}", settings, fn))
+    return items
+
+
 def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     """Run the iLQR peer rows; ``out`` makes rows resumable (``ilqr.jsonl``). Options: :func:`options`."""
     from mpnc_jax.baselines.ilqr import ILQRController
@@ -125,18 +172,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                     "linesearch": ctrl.linesearch, "diffilqrax": dq_version, "sees": sees}
 
         def fn(ctrl=ctrl):
-            r, res = _flight(sc, ctrl, n, chunked=True)
-            lat = np.asarray(res.update_seconds)
-            alive = int(r["scored_steps"]) if r["scored_steps"] is not None else n
-            n_up = max(1, min(lat.size, -(-alive // ctrl.update_every)))   # updates while alive
-            its = np.asarray(res.plan_info["iters"])[:n_up]
-            conv = np.asarray(res.plan_info["converged"])[:n_up]
-            r.update({"solve_median_ms": 1e3 * float(np.median(lat)),
-                      "solve_p95_ms": 1e3 * float(np.percentile(lat, 95)), "updates": int(lat.size),
-                      "iters_median": float(np.median(its)), "iters_mean": float(np.mean(its)),
-                      "converged_frac": float(np.mean(conv)),
-                      "solves_not_finite": int(np.sum(~np.asarray(res.plan_info["ok"])[:n_up]))})
-            return r
+            return ilqr_row(sc, ctrl, n)
 
         key = f"ilqr:n{n}:N{ctrl.horizon}:U{ctrl.update_every}:it{it}:{ctrl.hessian}:{ctrl.terminal}:c{int(ctrl.clip)}"
         rows.append(store.run(f"{key}:{sys_key}", settings, fn))

@@ -51,7 +51,26 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
                    help=f"fly only the first S samples (default: the whole flight; quick {QUICK_STEPS})")
     p.add_argument("--hidden", type=int, default=None, help="MPNC hidden neurons (default: the system's)")
     p.add_argument("--no-peers", action="store_true", help="leave out the iLQR and NMPC peers")
+    p.add_argument("--mpnc", default=None, metavar="L:E:U:N,...",
+                   help="MPNC settings as level:epochs:update:horizon, comma separated (default: MPNC_GRID; "
+                        "quick: QUICK_GRID)")
     return p
+
+
+def parse_grid(text: str) -> tuple:
+    """``"3:10:5:25,accurate:10:5:25"`` -> ``(("3", 10, 5, 25), ("accurate", 10, 5, 25))``; ValueError if malformed."""
+    from mpnc_jax.mpnc.jacobians import LEVELS
+
+    out = []
+    for part in text.split(","):
+        f = part.strip().split(":")
+        if len(f) != 4 or f[0] not in LEVELS:
+            raise ValueError(f"--mpnc: {part!r} is not level:epochs:update:horizon with a level of {', '.join(LEVELS)}")
+        e, u, n = (int(v) for v in f[1:])
+        if min(e, u, n) < 1 or u > n:
+            raise ValueError(f"--mpnc: {part!r} needs epochs, update >= 1 and update <= horizon")
+        out.append((f[0], e, u, n))
+    return tuple(out)
 
 
 def front(points) -> list[bool]:
@@ -157,6 +176,10 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     check_seeds(a.seeds, "python -m benchmarks pareto")
     if a.steps is not None and a.steps < 1:
         raise SystemExit(f"python -m benchmarks pareto: error: --steps must be >= 1, got {a.steps}")
+    try:
+        grid = parse_grid(a.mpnc) if a.mpnc else (QUICK_GRID if quick else MPNC_GRID)
+    except ValueError as err:
+        raise SystemExit(f"python -m benchmarks pareto: error: {err}") from None
     system, sc, sys_settings = load_scenario(a.system, a.speed)
     sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
     steps_s = a.steps if a.steps is not None else "all"
@@ -167,7 +190,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         items.append((f"{name}|steps={steps_s}|{sys_key}", {"controller": name, "label": name, "steps": steps_s,
                                                           **sys_settings},
                       lambda name=name: _feedback_row(sc, name, a.steps)))
-    for (level, epochs, update, horizon) in (QUICK_GRID if quick else MPNC_GRID):
+    for (level, epochs, update, horizon) in grid:
         settings = {"controller": "mpnc", "level": level, "epochs": epochs, "update": update, "horizon": horizon,
                     "hidden": a.hidden, "seeds": a.seeds, "steps": steps_s, **sys_settings,
                     "label": f"L{level} {horizon}/{update} e{epochs}"}

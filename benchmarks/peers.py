@@ -752,3 +752,39 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                "updates", "flight_compute_s", "compute_per_sample_ms", "wall_seconds",
                "compile_seconds", "ratio", "status"]
     return {"rows": rows, "columns": columns, "notes": notes}
+
+
+# --------------------------------------------------------------------------- rows of benchmarks pareto
+#: (variant, horizon) of the NMPC rows of ``python -m benchmarks pareto`` (re-solved every sample).
+PARETO_NMPC = (("nmpc", 25), ("nmpc-offset-free", 25), ("nmpc", 15), ("nmpc-offset-free", 15))
+
+
+def pareto_items(sc, *, steps, quick: bool, sys_key: str) -> list:
+    """``(key, settings, fn)`` rows for :mod:`benchmarks.pareto`: the NMPC variants (helicopter with
+    casadi only; none otherwise). ``compute_s`` is the flight's policy time (every solve with its
+    targets and terminal weight), the quantity MPNC's row reports for its flight."""
+    try:
+        import casadi  # noqa: F401
+        from mpnc_jax.systems.helicopter.nmpc_casadi import check_scenario
+
+        check_scenario(sc)
+    except (ImportError, ValueError):
+        return []
+    n = sc.n_steps if steps is None else min(int(steps), sc.n_steps)
+    items = []
+    for variant, horizon in (PARETO_NMPC[:1] if quick else PARETO_NMPC):
+        opts, model_info = NMPC_VARIANTS[variant]
+        settings = {"controller": variant, "label": f"{variant} N{horizon}", "horizon": horizon, "update": 1,
+                    "steps": n, "sees": f"{model_info}; {NMPC_STATE_SEEN[variant]}"}
+
+        def fn(opts=opts, horizon=horizon):
+            r = casadi_nmpc_flight(sc, n, horizon=horizon, **opts)
+            return {"cost_mean": r["cost"], "n_seeds": 1, "n_crashed": int(bool(r["crashed"])),
+                    "compute_s": r["policy_total_seconds"], "wall_s": r["wall_seconds"],
+                    "latency_median_ms": 1e3 * r["policy_seconds"], "latency_p95_ms": 1e3 * r["policy_p95_seconds"],
+                    "latency_kind": "per update (one IPOPT solve + targets + terminal P)",
+                    "ipopt_cpu_median_ms": 1e3 * r["solve_cpu_seconds"], "ipopt_failures": r["failures"],
+                    "iterations_median": r["iterations_median"]}
+
+        items.append((f"{variant}|N={horizon}|steps={n}|{sys_key}", settings, fn))
+    return items

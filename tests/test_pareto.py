@@ -43,3 +43,10 @@ def test_quick_pareto_on_cartpole_marks_the_front_and_resumes(tmp_path):
 def test_bad_seeds_fail_before_any_work():
     with pytest.raises(SystemExit, match="seeds"):
         pareto.run(quick=True, argv=["--system", "cartpole", "--seeds", "0"])
+
+
+def test_bad_grid_fails_before_any_work():
+    with pytest.raises(SystemExit, match="level:epochs:update:horizon"):
+        pareto.run(quick=True, argv=["--system", "cartpole", "--mpnc", "3:10:5"])
+    with pytest.raises(SystemExit, match="update <= horizon"):
+        pareto.run(quick=True, argv=["--system", "cartpole", "--mpnc", "3:10:30:25"])
