@@ -70,6 +70,7 @@ def test_rowstore_records_errors_nonfinite_and_resumes(tmp_path):
     assert reused["reused_from"] == "t"
 
 
+@pytest.mark.slow
 def test_mpnc_quick_and_resume(out):
     from benchmarks import mpnc
 
@@ -82,6 +83,7 @@ def test_mpnc_quick_and_resume(out):
     assert rep2["rows"][0]["resumed"]
 
 
+@pytest.mark.slow
 def test_levels_quick(out):
     from benchmarks import levels
 
@@ -119,6 +121,7 @@ def test_grid_quick(out):
     assert "n_seeds" not in rep["rows"][0]   # SDRE has no network: one flight
 
 
+@pytest.mark.slow
 def test_flight_quick_via_dispatcher(out, capsys):
     from benchmarks.__main__ import main
 
@@ -188,6 +191,7 @@ def test_flight_on_another_system_via_dispatcher(other_system, tmp_path, capsys)
     assert rep["rows"][2]["perturbed"].startswith("initial state") and rep["rows"][2]["system"] == other_system
 
 
+@pytest.mark.slow
 def test_peers_quick_on_another_system(other_system):
     from benchmarks import peers
 
