@@ -11,7 +11,14 @@ realistic SDRE case), n = 12, m = 4, random SPD Q and R. Measured:
   A, B, Q, R, single and batched.
 
 Goals (issue 2): single jitted solve no slower than scipy's; vmapped batch >= 10x
-scipy's per-solve throughput; value-and-grad <= 3x the solve alone.
+scipy's per-solve throughput; value-and-grad <= 3x the solve alone. Issue 14 (item 5),
+on the 2-core CPU: single DARE <= 0.15 ms and >= 8x scipy; batched <= 25 us per solve
+and >= 48x scipy (the ``goal14``/``met14`` columns). A certified DARE of this size is
+about 0.5 MFLOP, ~10 us at one AVX2 core's peak (``vs_arith``: per-solve time / 10 us).
+
+Context row: the single solve with ``RiccatiOptions(lu_unbatched=False)`` (the looped
+pure-jnp elimination instead of LAPACK LU in the unbatched program), timed in the same
+process, so that the LU lever's before/after needs no second run.
 """
 from __future__ import annotations
 
@@ -29,6 +36,10 @@ from mpnc_jax.linalg import RiccatiOptions
 #: The experiment of session 3 (formerly benchmarks/experiment_uncertified.py), as a value:
 #: doubling only, no Newton step, no stability certificate. Not a shipped configuration.
 UNCERTIFIED = RiccatiOptions(newton_steps=0, check_stability=False)
+#: The unbatched solve as it was before issue 14's item 5: looped Gauss-Jordan, no LAPACK LU.
+GJ_SINGLE = RiccatiOptions(lu_unbatched=False)
+#: Issue 14's arithmetic estimate of one certified DARE, n = 12, m = 4 (0.5 MFLOP at AVX2 peak).
+ARITH_S = 10e-6
 
 
 def _spd(rng, k):
@@ -48,6 +59,15 @@ def c2d_systems(count: int, n: int, m: int, seed: int = 0, dt: float = 0.01):
         E = sl.expm(dt * M)
         out.append((E[:n, :n], E[:n, n:], _spd(rng, n), _spd(rng, m), Ac - 2.0 * np.eye(n), Bc))
     return tuple(np.stack(x) for x in zip(*out))
+
+
+def _loadavg() -> str:
+    try:
+        import os
+
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
 
 
 def _scipy_loop(fn, systems, k):
@@ -81,6 +101,7 @@ def run(quick: bool = False) -> dict:
 
     vg = jax.value_and_grad(loss_d, argnums=(0, 1, 2, 3))
     single = jax.jit(solve_dare)
+    single_gj = jax.jit(lambda A, B, Q, R: solve_dare(A, B, Q, R, options=GJ_SINGLE))
     single_c = jax.jit(solve_care)
     batched = jax.jit(jax.vmap(solve_dare))
     batched_c = jax.jit(jax.vmap(solve_care))
@@ -90,6 +111,7 @@ def run(quick: bool = False) -> dict:
 
     args1 = (jA[0], jB[0], jQ[0], jR[0])
     t_single = time_fn(single, *args1, repeats=repeats, number=number)
+    t_single_gj = time_fn(single_gj, *args1, repeats=repeats, number=number)
     t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
     t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
     t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)
@@ -104,6 +126,8 @@ def run(quick: bool = False) -> dict:
     err = np.linalg.norm(np.asarray(sol.P[:k_ref]) - Pref, axis=(1, 2)) / np.linalg.norm(Pref, axis=(1, 2))
 
     ms = 1e3
+    # the arithmetic estimate is for n = 12, m = 4 only (quick mode: none)
+    va = (lambda t: t / ARITH_S) if (n, m) == (12, 4) else (lambda t: "")
     per_b = t_batch["median_s"] / batch
     per_bc = t_batch_c["median_s"] / batch
     per_vgb = t_vgb["median_s"] / batch
@@ -113,15 +137,24 @@ def run(quick: bool = False) -> dict:
         {"task": "DARE single: jax.jit(solve_dare)", "n": n, "m": m, "batch": 1,
          "per_solve_ms": t_single["median_s"] * ms, "p95_ms": t_single["p95_s"] * ms,
          "compile_s": t_single["first_s"], "ratio": t_single["median_s"] / sd,
-         "goal": "jax/scipy <= 1", "met": t_single["median_s"] <= sd},
+         "goal": "jax/scipy <= 1", "met": t_single["median_s"] <= sd,
+         "goal14": "<= 0.15 ms and scipy/jax >= 8",
+         "met14": t_single["median_s"] <= 0.15e-3 and sd / t_single["median_s"] >= 8,
+         "vs_arith": va(t_single["median_s"])},
+        {"task": "context: DARE single, looped Gauss-Jordan (lu_unbatched=False)", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": t_single_gj["median_s"] * ms, "p95_ms": t_single_gj["p95_s"] * ms,
+         "compile_s": t_single_gj["first_s"], "ratio": t_single_gj["median_s"] / sd,
+         "goal": "before (issue 14)", "met": ""},
         {"task": "DARE batch: jit(vmap(solve_dare))", "n": n, "m": m, "batch": batch,
          "per_solve_ms": per_b * ms, "p95_ms": t_batch["p95_s"] / batch * ms,
          "compile_s": t_batch["first_s"], "ratio": sd / per_b,
-         "goal": "scipy/jax >= 10", "met": sd / per_b >= 10},
+         "goal": "scipy/jax >= 10", "met": sd / per_b >= 10,
+         "goal14": "<= 0.025 ms and scipy/jax >= 48", "met14": per_b <= 25e-6 and sd / per_b >= 48,
+         "vs_arith": va(per_b), "batch_to_single": t_single["median_s"] / per_b},
         {"task": "DARE batch, uncertified (RiccatiOptions)", "n": n, "m": m, "batch": batch,
          "per_solve_ms": t_batch_unc["median_s"] / batch * ms, "p95_ms": t_batch_unc["p95_s"] / batch * ms,
          "compile_s": t_batch_unc["first_s"], "ratio": sd / (t_batch_unc["median_s"] / batch),
-         "goal": "experiment (bound)", "met": ""},
+         "goal": "experiment (bound)", "met": "", "vs_arith": va(t_batch_unc["median_s"] / batch)},
         {"task": "DARE value_and_grad single", "n": n, "m": m, "batch": 1,
          "per_solve_ms": t_vg1["median_s"] * ms, "p95_ms": t_vg1["p95_s"] * ms,
          "compile_s": t_vg1["first_s"], "ratio": t_vg1["median_s"] / t_single["median_s"],
@@ -146,9 +179,15 @@ def run(quick: bool = False) -> dict:
         f"median {int(np.median(np.asarray(sol.iterations)))}, max {int(np.max(np.asarray(sol.iterations)))}; "
         f"max ||P - P_scipy||/||P_scipy|| over {k_ref}: {err.max():.2e}",
         "ratio column: single rows jax/scipy time; batch rows scipy per-call / jax per-solve "
-        "(throughput gain); value_and_grad rows vg time / solve time.",
+        "(throughput gain); value_and_grad rows vg time / solve time. vs_arith: per-solve time / "
+        "10 us (issue 14's estimate: 0.5 MFLOP at one AVX2 core's peak); batch_to_single: single "
+        "solve time / batched per-solve time.",
+        f"single solve: LAPACK LU {t_single['median_s'] * ms:.3f} ms vs looped Gauss-Jordan "
+        f"{t_single_gj['median_s'] * ms:.3f} ms ({t_single_gj['median_s'] / t_single['median_s']:.2f}x); "
+        f"load average {_loadavg()}.",
         f"scipy: median of {n_scipy} calls; jax: median of {repeats} samples "
         f"({number} calls each for single rows); first (compiling) call excluded.",
     ]
-    columns = ["task", "n", "m", "batch", "per_solve_ms", "p95_ms", "compile_s", "ratio", "goal", "met"]
+    columns = ["task", "n", "m", "batch", "per_solve_ms", "p95_ms", "compile_s", "ratio", "goal", "met",
+               "goal14", "met14", "vs_arith", "batch_to_single"]
     return {"rows": rows, "columns": columns, "notes": notes}

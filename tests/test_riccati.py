@@ -354,6 +354,29 @@ def test_batch_matches_single_solves_within_documented_tolerance():
         assert worst <= 1e-11, worst
 
 
+def test_unbatched_lu_solves_match_the_elimination_and_stay_out_of_vmapped_programs():
+    """Single solves use LAPACK LU (``RiccatiOptions.lu_unbatched``, the default); vmapped
+    ones never do. The two agree with the pure-jnp elimination to round-off on the DARE and
+    CARE classes (and in certificate and iteration count), n = 12 included."""
+    from mpnc_jax.linalg import RiccatiOptions
+
+    gj = RiccatiOptions(lu_unbatched=False)
+    for solve, gen, kind, seed, n, m in ((solve_dare_certified, dare_system, "c2d", 41, 12, 4),
+                                         (solve_dare_certified, dare_system, "random", 42, 4, 2),
+                                         (solve_care_certified, care_system, "random", 43, 6, 2)):
+        A, B, Q, R = batch(gen, kind, seed, n, m, count=6)
+        lu_fn = jax.jit(solve)
+        gj_fn = jax.jit(lambda *a, solve=solve: solve(*a, options=gj))
+        assert "lapack" in lu_fn.lower(A[0], B[0], Q[0], R[0]).as_text().lower()
+        assert "custom_call" not in gj_fn.lower(A[0], B[0], Q[0], R[0]).as_text()
+        assert "lapack" not in jax.jit(jax.vmap(solve)).lower(A, B, Q, R).as_text().lower()
+        for i in range(6):
+            a, b = lu_fn(A[i], B[i], Q[i], R[i]), gj_fn(A[i], B[i], Q[i], R[i])
+            assert bool(a.ok) and bool(b.ok) and int(a.iterations) == int(b.iterations)
+            assert _relerr(np.asarray(a.P), np.asarray(b.P)) < 1e-11
+            assert _relerr(np.asarray(a.K), np.asarray(b.K)) < 1e-11
+
+
 # ----------------------------------------------------------------------------- degenerate cases
 
 
@@ -518,6 +541,9 @@ def test_spectral_radius_estimate():
     est = np.asarray(jax.jit(jax.vmap(spectral_radius))(Ms))
     ref = np.max(np.abs(np.linalg.eigvals(Ms)), axis=-1)
     assert np.max(np.abs(est - ref) / ref) < 1e-9
+    for sq in (31, 40, 41):   # the estimate normalizes before every second squaring: odd counts too
+        est = np.asarray(jax.vmap(lambda M, sq=sq: spectral_radius(M, squarings=sq))(Ms[:20]))
+        assert np.max(np.abs(est - ref[:20]) / ref[:20]) < 1e-8
     J = 0.999 * np.eye(6) + np.diag(np.ones(5), 1)  # non-normal Jordan block
     assert abs(float(spectral_radius(J)) - 0.999) < 1e-6
     assert float(spectral_radius(np.zeros((3, 3)))) == 0.0

@@ -31,7 +31,7 @@ from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
-from mpnc_jax.linalg.solve import gj_solve
+from mpnc_jax.linalg.solve import gj_solve, small_solve
 
 __all__ = ["solve_stein", "solve_lyapunov"]
 
@@ -71,9 +71,9 @@ def _cayley(A, Q, gamma, unroll):
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
     Am = A - gamma * eye
-    F = gj_solve(Am, A + gamma * eye, unroll=unroll)
-    W = gj_solve(Am, Q, unroll=unroll)                      # (A - gI)^-1 Q
-    C = 2.0 * gamma * gj_solve(Am, W.T, unroll=unroll).T    # 2g (A - gI)^-1 Q (A - gI)^-T
+    F = small_solve(Am, A + gamma * eye, unroll)
+    W = small_solve(Am, Q, unroll)                      # (A - gI)^-1 Q
+    C = 2.0 * gamma * small_solve(Am, W.T, unroll).T    # 2g (A - gI)^-1 Q (A - gI)^-T
     return F, C
 
 
@@ -91,7 +91,7 @@ def balanced_gamma(A, unroll=False):
     where A is singular. Not differentiated."""
     A = lax.stop_gradient(A)
     n = A.shape[0]
-    Ainv = gj_solve(A, jnp.eye(n, dtype=A.dtype), unroll=unroll)
+    Ainv = small_solve(A, jnp.eye(n, dtype=A.dtype), unroll)
     na, ni = jnp.linalg.norm(A), jnp.linalg.norm(Ainv)
     g = jnp.sqrt(na / ni)
     good = jnp.isfinite(g) & (g > 0) & jnp.isfinite(ni) & (ni > 0)
@@ -113,7 +113,7 @@ def _lyap_item(A, Q, gamma, maxiter, unroll):
 
 def _lyap_primal(opts: RiccatiOptions):
     """(A, Q, gamma) -> X with ``A X + X A' + Q = 0`` (NaN where not converged), chunked."""
-    single = functools.partial(_lyap_item, maxiter=opts.smith_maxiter, unroll=opts.unroll_for(0, False))
+    single = functools.partial(_lyap_item, maxiter=opts.smith_maxiter, unroll=opts.solver_for(0, False))
 
     def batched(A, Q, g):
         unroll = opts.unroll_for(A.shape[-1], batched=True)

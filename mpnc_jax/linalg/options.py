@@ -52,6 +52,12 @@ class RiccatiOptions(pytree.PyTreeNode):
         chunks on the CPU backend (``batching.py``); None: never chunk.
       unroll: Gauss-Jordan eliminations unrolled in Python (True), looped (False), or
         None: unrolled inside chunked vmapped batches for n <= UNROLL_MAX, looped otherwise.
+      lu_unbatched: with ``unroll=None``, the solves of an *unbatched* (single) solve are
+        LAPACK LU (``jnp.linalg.solve``) instead of the looped elimination: 3 library calls
+        in place of ``n`` loop iterations of small kernels. Batched (vmapped) solves never
+        use it: the chunked vmap rule swaps in the Gauss-Jordan per-item function, so no
+        vmapped program holds a batched ``getrf`` (the 2-thread CPU deadlock, ``solve.py``).
+        Results agree with the elimination's to round-off (not bit-identical).
     """
 
     maxiter: int = _static(60)
@@ -65,6 +71,7 @@ class RiccatiOptions(pytree.PyTreeNode):
     smith_maxiter: int = _static(50)
     cpu_chunk: int | None = _static(64)
     unroll: bool | None = _static(None)
+    lu_unbatched: bool = _static(True)
 
     def __post_init__(self):
         for name in ("maxiter", "newton_steps", "fallback_newton", "rho_squarings", "smith_maxiter"):
@@ -83,6 +90,13 @@ class RiccatiOptions(pytree.PyTreeNode):
         if self.unroll is not None:
             return bool(self.unroll)
         return bool(batched and n <= UNROLL_MAX)
+
+    def solver_for(self, n: int, batched: bool):
+        """Solve method (``solve.small_solve``) of an (n, n) system: ``"lu"`` (LAPACK LU,
+        unbatched only, see ``lu_unbatched``) or the ``unroll`` bool of :meth:`unroll_for`."""
+        if not batched and self.unroll is None and self.lu_unbatched:
+            return "lu"
+        return self.unroll_for(n, batched)
 
 
 #: The default settings (the values the solvers had as module globals before).

@@ -33,8 +33,13 @@ Algorithms (numerics in ``shared/reference/riccati.md``):
   stabilizes the pair whenever it is stabilizable. Under ``vmap`` the fallback
   runs only for chunks that contain such an item (``lax.cond`` on the chunk).
   The CARE needs a nonsingular (positive definite) ``R`` (as scipy's CARE).
-* Linear solves are ``gj_solve`` (pure ``jnp``), never LAPACK LU: vmapped
-  programs with two batched ``getrf`` calls deadlock on a 2-thread CPU.
+* Linear solves inside vmapped (batched) programs are ``gj_solve`` (pure ``jnp``),
+  never LAPACK LU: vmapped programs with two batched ``getrf`` calls deadlock on a
+  2-thread CPU. An unbatched solve uses LAPACK LU (``jnp.linalg.solve``) instead
+  (``RiccatiOptions.lu_unbatched``, default True): its per-item function is the
+  unbatched side of a ``custom_vmap`` (``batching.cpu_chunked``) whose batching rule
+  runs the Gauss-Jordan variant, so LU never gets batched. Derivative rules
+  (tangent solves, final gain) keep ``gj_solve`` in both cases.
 * Derivatives by implicit differentiation as a ``jax.custom_jvp``: the tangent
   ``dX`` of the reduced equation solves one Stein (DARE) or Lyapunov (CARE)
   equation in the closed loop ``Ac = A - BK``,
@@ -99,7 +104,7 @@ from mpnc_jax.linalg.lyapunov import (
     stein_linear,
 )
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
-from mpnc_jax.linalg.solve import gj_solve
+from mpnc_jax.linalg.solve import LU, gj_solve, small_solve
 
 __all__ = [
     "RiccatiError",
@@ -164,10 +169,41 @@ def _margin(opts: RiccatiOptions, dtype) -> float:
 def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squarings) -> jax.Array:
     """Eig-free estimate of the spectral radius ``rho(M)`` of an (n, n) matrix.
 
-    Repeated normalized squaring: ``M <- (M / ||M||)^2`` while accumulating
-    ``log ||M|| / 2^k``, so ``rho ~ ||M^(2^k)||^(1/2^k)``; error ~1e-12 for
-    n = 12 in float64 (riccati.md 3.4). Not differentiated (stop_gradient).
+    Repeated normalized squaring, ``rho ~ ||M^(2^k)||^(1/2^k)`` with ``k = squarings``;
+    error ~1e-12 for n = 12 in float64 (riccati.md 3.4). The matrix is normalized to
+    ``||.||_F = 1`` before every *second* squaring (``M <- (M / ||M||)^4``, accumulating
+    ``log ||M|| / 4^j``): a matrix of norm 1 has powers of norm <= 1, so nothing
+    overflows, and half the normalizations (a reduction and a scaling each) are saved;
+    the loop is unrolled (straight-line code: no per-iteration loop overhead). An odd
+    ``squarings`` ends with one normalized squaring. Not differentiated (stop_gradient).
     """
+    M = lax.stop_gradient(jnp.asarray(M))
+    tiny = jnp.finfo(M.dtype).tiny
+    logr = jnp.zeros((), M.dtype)
+    w = 1.0                                  # 1 / 2^(squarings done so far)
+
+    def normalized(M):
+        safe = jnp.maximum(jnp.linalg.norm(M), tiny)
+        return M / safe, jnp.log(safe)
+
+    for _ in range(squarings // 2):
+        Mn, lg = normalized(M)
+        logr = logr + lg * w
+        M2 = Mn @ Mn
+        M = M2 @ M2
+        w = w / 4.0
+    if squarings % 2:
+        Mn, lg = normalized(M)
+        logr = logr + lg * w
+        M = Mn @ Mn
+        w = w / 2.0
+    logr = logr + jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny)) * w
+    return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
+
+
+def _spectral_radius_v0(M, squarings):
+    """The previous estimate (one normalization per squaring, in a fori_loop): kept for
+    the before/after comparison of ``benchmarks/profile_dare.py`` only."""
     M = lax.stop_gradient(jnp.asarray(M))
     tiny = jnp.finfo(M.dtype).tiny
 
@@ -269,7 +305,7 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
     def body(c):
         k, Ak, Gk, Hk, _, _ = c
         W = eye + Gk @ Hk
-        Sol = gj_solve(W, jnp.concatenate([Ak, Gk], axis=1), unroll=unroll)
+        Sol = small_solve(W, jnp.concatenate([Ak, Gk], axis=1), unroll)
         WA, WG = Sol[:, :n], Sol[:, n:]
         D = _sym(Ak.T @ Hk @ WA)
         Hn = Hk + D
@@ -284,6 +320,12 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
     return H, k, converged
 
 
+def _once(unroll):
+    """Solve method of a one-off (not per-iteration) solve: LU where the caller's is LU
+    (unbatched), else the compact looped elimination (in batches too: small program)."""
+    return LU if unroll == LU else False
+
+
 def _gain(A, B, R, S, X, discrete, unroll=False):
     """DARE ``K = (R + B'XB)^-1 (B'XA + S')``; CARE ``K = R^-1 (B'X + S')``; (m, n)."""
     if discrete:
@@ -295,7 +337,7 @@ def _gain(A, B, R, S, X, discrete, unroll=False):
         M = R
     if S is not None:
         rhs = rhs + S.T
-    return gj_solve(M, rhs, unroll=unroll)
+    return small_solve(M, rhs, unroll)
 
 
 def _weight(Q, R, S, K):
@@ -311,8 +353,8 @@ def _reduce_cross(A, B, Q, R, S, unroll):
     """``(A - B R^-1 S', B R^-1 B', Q - S R^-1 S')``."""
     n = A.shape[0]
     if S is None:
-        return A, _sym(B @ gj_solve(R, B.T, unroll=unroll)), _sym(Q)
-    Z = gj_solve(R, jnp.concatenate([B.T, S.T], axis=1), unroll=unroll)
+        return A, _sym(B @ small_solve(R, B.T, unroll)), _sym(Q)
+    Z = small_solve(R, jnp.concatenate([B.T, S.T], axis=1), unroll)
     RiB, RiS = Z[:, :n], Z[:, n:]
     return A - B @ RiS, _sym(B @ RiB), _sym(Q - S @ RiS)
 
@@ -330,9 +372,9 @@ def _sdac(A, G, Q, tol, maxiter, unroll):
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
     g = _care_gamma(A, G, Q)
-    Ag_inv = gj_solve(A - g * eye, eye, unroll=False)          # (A - gI)^-1
+    Ag_inv = small_solve(A - g * eye, eye, _once(unroll))          # (A - gI)^-1
     W = (A - g * eye).T + Q @ Ag_inv @ G         # W = Ag' + Q Ag^-1 G, and V = Ag + G Ag^-T Q = W'
-    W_inv = gj_solve(W, eye, unroll=False)
+    W_inv = small_solve(W, eye, _once(unroll))
     A0 = eye + 2.0 * g * W_inv.T                 # I + 2g V^-1
     G0 = 2.0 * g * (Ag_inv @ G @ W_inv)          # 2g Ag^-1 G W^-1
     H0 = 2.0 * g * (W_inv @ Q @ Ag_inv)          # 2g W^-1 Q Ag^-1
@@ -438,7 +480,7 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
         else:
             XAc = X @ Ac
             res = _sym(XAc.T + XAc + _weight(Q, R, S, K))
-            dX = _lyap_item(Ac.T, res, balanced_gamma(Ac.T), opts.smith_maxiter, False)
+            dX = _lyap_item(Ac.T, res, balanced_gamma(Ac.T, _once(unroll)), opts.smith_maxiter, _once(unroll))
         # A correction that did not converge (closed loop of X not stable enough for the
         # Smith cap) is skipped: the certificate then judges the doubling's X as it is.
         X = jnp.where(jnp.all(jnp.isfinite(dX)), _sym(X + dX), X)
@@ -449,8 +491,8 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
     elif discrete:
         rho = spectral_radius(Ac, squarings=opts.rho_squarings)
     else:
-        g = balanced_gamma(Ac, False)
-        rho = spectral_radius(gj_solve(Ac - g * eye, Ac + g * eye, unroll=False),
+        g = balanced_gamma(Ac, _once(unroll))
+        rho = spectral_radius(small_solve(Ac - g * eye, Ac + g * eye, _once(unroll)),
                               squarings=opts.rho_squarings)
     return X, iters, converged, residual, rho
 
@@ -460,7 +502,7 @@ def _need_fallback(X, converged):
 
 
 def _nodiff_single(*args, opts, discrete):
-    unroll = opts.unroll_for(args[0].shape[0], batched=False)
+    unroll = opts.solver_for(args[0].shape[0], batched=False)     # LU: never under vmap
     X, k, c = _primary(args, opts, discrete, unroll)
     if opts.fallback_newton > 0:
         X, k, c = lax.cond(_need_fallback(X, c),

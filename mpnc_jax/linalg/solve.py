@@ -8,6 +8,10 @@ routines use only gathers, outer products and elementwise ops, so they vmap,
 jit, differentiate (ordinary autodiff through the elimination; the pivot
 choice is piecewise constant) and run on any backend.
 
+:func:`small_solve` picks between these and LAPACK LU by a static method: the Riccati
+solvers use LU only in unbatched programs (``RiccatiOptions.lu_unbatched``), where it
+replaces ``n`` loop iterations of small kernels by three library calls.
+
 They are meant for the small systems of control work (n up to a few dozen).
 Cost is O(n^2 (n + k)). The elimination is either a ``lax.fori_loop`` over one
 step (compact: the default) or unrolled in Python (``n`` copies of the step),
@@ -26,6 +30,9 @@ import jax.numpy as jnp
 from jax import lax
 
 __all__ = ["gj_solve", "gj_inv", "UNROLL_MAX"]
+
+#: ``method`` value of :func:`small_solve` for a LAPACK LU solve (unbatched programs only).
+LU = "lu"
 
 from mpnc_jax.linalg.options import UNROLL_MAX  # noqa: E402  (re-exported)
 
@@ -97,3 +104,24 @@ def gj_inv(A: jax.Array) -> jax.Array:
     """Inverse of a nonsingular (n, n) matrix by :func:`gj_solve` (no LAPACK)."""
     A = jnp.asarray(A)
     return gj_solve(A, jnp.eye(A.shape[0], dtype=A.dtype))
+
+
+def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
+    """Solve ``A X = B`` ((n, n), (n, k) or (n,)) by the static ``method``.
+
+    ``method`` is ``LU`` (``"lu"``: ``jnp.linalg.solve``, a LAPACK ``getrf`` + ``getrs``
+    on CPU) or a bool, the ``unroll`` argument of :func:`gj_solve` (pure ``jnp``).
+
+    ``LU`` is for *unbatched* programs only: it is what the per-item (single-solve)
+    function of a :func:`~mpnc_jax.linalg.batching.cpu_chunked` rule uses, which never
+    runs under ``vmap`` (the rule replaces it by the batched function, whose solves are
+    Gauss-Jordan): vmapped programs must not hold batched ``getrf`` calls (the 2-thread
+    CPU deadlock of the module docstring). In an unbatched program one LU is 3 LAPACK
+    calls where the looped elimination is ``n`` loop iterations of several small
+    kernels each (``benchmarks/RESULTS.md``, "Riccati speed (issue 14, item 5)").
+    """
+    if isinstance(method, str):
+        if method != LU:
+            raise ValueError(f"small_solve: unknown method {method!r}")
+        return jnp.linalg.solve(A, B)
+    return gj_solve(A, B, unroll=bool(method))
