@@ -370,6 +370,13 @@ def test_unbatched_lu_solves_match_the_elimination_and_stay_out_of_vmapped_progr
         assert "lapack" in lu_fn.lower(A[0], B[0], Q[0], R[0]).as_text().lower()
         assert "custom_call" not in gj_fn.lower(A[0], B[0], Q[0], R[0]).as_text()
         assert "lapack" not in jax.jit(jax.vmap(solve)).lower(A, B, Q, R).as_text().lower()
+        # Forward mode vmaps the tangents: the unbatched primal may use LU, but no getrf is batched.
+        P_of = lambda *a, solve=solve: solve(*a).P  # noqa: E731
+        text = jax.jit(jax.jacfwd(P_of)).lower(A[0], B[0], Q[0], R[0]).as_text()
+        batch_dims = re.findall(r'lapack_dgetrf_ffi[^\n]*?num_batch_dims = "(\d+)"', text)
+        assert batch_dims and all(d == "0" for d in batch_dims), batch_dims
+        text = jax.jit(jax.vmap(jax.jacfwd(P_of))).lower(A[:2], B[:2], Q[:2], R[:2]).as_text()
+        assert "lapack" not in text.lower()
         for i in range(6):
             a, b = lu_fn(A[i], B[i], Q[i], R[i]), gj_fn(A[i], B[i], Q[i], R[i])
             assert bool(a.ok) and bool(b.ok) and int(a.iterations) == int(b.iterations)
