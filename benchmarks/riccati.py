@@ -70,6 +70,25 @@ def _loadavg() -> str:
         return "n/a"
 
 
+def _interleaved(fns, args, repeats: int, number: int) -> list[dict]:
+    """``time_fn`` statistics for several functions of the same arguments, their samples
+    taken in turn (first, compiling calls timed apart)."""
+    firsts, samples = [], [[] for _ in fns]
+    for fn in fns:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        firsts.append(time.perf_counter() - t0)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for _ in range(number):
+                out = fn(*args)
+            jax.block_until_ready(out)
+            samples[i].append((time.perf_counter() - t0) / number)
+    return [{"first_s": f, "median_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95)),
+             "min_s": min(v), "repeats": repeats} for f, v in zip(firsts, samples)]
+
+
 def _scipy_loop(fn, systems, k):
     times = []
     for i in range(k):
@@ -110,8 +129,9 @@ def run(quick: bool = False) -> dict:
     vg_batched = jax.jit(jax.vmap(vg))
 
     args1 = (jA[0], jB[0], jQ[0], jR[0])
-    t_single = time_fn(single, *args1, repeats=repeats, number=number)
-    t_single_gj = time_fn(single_gj, *args1, repeats=repeats, number=number)
+    # the two single-solve variants are timed interleaved (sample by sample), so that the
+    # load of a shared machine drifting during the run hits both alike
+    t_single, t_single_gj = _interleaved([single, single_gj], args1, repeats=repeats, number=number)
     t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
     t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
     t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)

@@ -201,25 +201,6 @@ def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squari
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
 
 
-def _spectral_radius_v0(M, squarings):
-    """The previous estimate (one normalization per squaring, in a fori_loop): kept for
-    the before/after comparison of ``benchmarks/profile_dare.py`` only."""
-    M = lax.stop_gradient(jnp.asarray(M))
-    tiny = jnp.finfo(M.dtype).tiny
-
-    def body(k, c):
-        M, logr = c
-        nrm = jnp.linalg.norm(M)
-        safe = jnp.maximum(nrm, tiny)
-        logr = logr + jnp.log(safe) / (2.0 ** k)
-        Mn = M / safe
-        return Mn @ Mn, logr
-
-    M, logr = lax.fori_loop(0, squarings, body, (M, jnp.zeros((), M.dtype)))
-    logr = logr + jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny)) / (2.0 ** squarings)
-    return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
-
-
 def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
 
