@@ -54,7 +54,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from mpnc_jax import pytree
-from mpnc_jax.control.controller import Controller
+from mpnc_jax.control.controller import Controller, check_receding_horizon
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost, terminal_cost
 
@@ -107,13 +107,7 @@ class ILQRController(Controller):
     plans = True
 
     def __post_init__(self):
-        for name in ("horizon", "max_iter"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"ILQRController: {name} must be an integer >= 1, got {v!r}")
-        if not 1 <= self.update_every <= self.horizon:
-            raise ValueError(f"ILQRController: need 1 <= update_every ({self.update_every}) <= horizon "
-                             f"({self.horizon})")
+        check_receding_horizon(self, "ILQRController", ("horizon", "max_iter"))
         if not (isinstance(self.kkt_tol, float) and self.kkt_tol > 0):
             raise ValueError(f"ILQRController: kkt_tol must be a positive float, got {self.kkt_tol!r}")
         if self.hessian not in HESSIANS:

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from mpnc_jax import pytree
-from mpnc_jax.control.controller import Controller
+from mpnc_jax.control.controller import Controller, check_receding_horizon
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost, terminal_cost
 from mpnc_jax.mpnc.jacobians import Exact, JacobianStrategy, SDCJacobian, StepMatrices
@@ -70,12 +70,7 @@ class ShootingMPC(Controller):
     plans = True
 
     def __post_init__(self):
-        for name in ("horizon", "epochs"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"ShootingMPC: {name} must be an integer >= 1, got {v!r}")
-        if not 1 <= self.update_every <= self.horizon:
-            raise ValueError(f"ShootingMPC: need 1 <= update_every ({self.update_every}) <= horizon ({self.horizon})")
+        check_receding_horizon(self, "ShootingMPC", ("horizon", "epochs"))
         if not isinstance(self.strategy, (Exact, SDCJacobian)):
             raise ValueError(f"ShootingMPC: strategy must be Exact() or SDCJacobian(), got {self.strategy!r}")
 

@@ -51,6 +51,18 @@ def observe(model, task, m: jax.Array, k) -> Observation:
     return Observation(m, x, x_des, task.error(x, x_des))
 
 
+def check_receding_horizon(ctrl, owner: str, counts=("horizon",)) -> None:
+    """``ValueError`` unless every attribute of ``ctrl`` named in ``counts`` is an ``int >= 1``
+    (a bool is refused) and ``1 <= ctrl.update_every <= ctrl.horizon``; messages start with
+    ``owner`` (for the ``__post_init__`` of receding-horizon controllers)."""
+    for name in counts:
+        v = getattr(ctrl, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{owner}: {name} must be an integer >= 1, got {v!r}")
+    if not 1 <= ctrl.update_every <= ctrl.horizon:
+        raise ValueError(f"{owner}: need 1 <= update_every ({ctrl.update_every}) <= horizon ({ctrl.horizon})")
+
+
 class Controller(pytree.PyTreeNode, abc.ABC, kw_only=True):
     """Abstract controller; see the module docstring for the protocol."""
 
