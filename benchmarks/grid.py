@@ -64,11 +64,12 @@ def mpnc_row(sc, a, h, n, u, ph) -> dict:
     return {**row, **seeds}
 
 
-def sdre_row(sc, steps) -> dict:
+def sdre_row(sc, steps, name: str = "sdre") -> dict:
+    """One compiled flight of the feedback controller ``name`` (default SDRE), first ``steps`` samples."""
     from mpnc_jax.flight import flight_metrics, fly
     from mpnc_jax.scenario import flight_spec, make_controller
 
-    spec = flight_spec(sc, make_controller("sdre", sc), None if steps is None else min(int(steps), sc.n_steps))
+    spec = flight_spec(sc, make_controller(name, sc), None if steps is None else min(int(steps), sc.n_steps))
     res = fly(spec, sc.s0)
     m = flight_metrics(res.records, res.final, spec)
     return {"cost": m["cost"], "crashed": m["crashed"], "crash_reason": m["crash_reason"],

@@ -101,16 +101,13 @@ def sees(sc, kind: str) -> str:
 
 
 def _feedback_row(sc, name: str, steps) -> dict:
-    from mpnc_jax.flight import flight_metrics, fly
-    from mpnc_jax.scenario import flight_spec, make_controller
+    from benchmarks.grid import sdre_row
 
-    spec = flight_spec(sc, make_controller(name, sc), None if steps is None else min(int(steps), sc.n_steps))
-    res = fly(spec, sc.s0)
-    m = flight_metrics(res.records, res.final, spec)
-    return {"cost_mean": m["cost"], "n_seeds": 1, "n_crashed": int(m["crashed"]), "crash_reason": m["crash_reason"],
-            "compute_s": float(res.wall_seconds), "compile_s": float(res.compile_seconds),
-            "latency_p95_ms": 1e3 * float(res.wall_seconds) / spec.n_steps, "latency_kind": "mean per sample",
-            "sees": sees(sc, "feedback"), "n_steps": spec.n_steps}
+    r = sdre_row(sc, steps, name)
+    return {"cost_mean": r["cost"], "n_seeds": 1, "n_crashed": int(r["crashed"]), "crash_reason": r["crash_reason"],
+            "compute_s": float(r["seconds"]), "compile_s": float(r["compile_s"]),
+            "latency_p95_ms": 1e3 * float(r["seconds"]) / r["n_steps"], "latency_kind": "mean per sample",
+            "sees": sees(sc, "feedback"), "n_steps": r["n_steps"]}
 
 
 def _mpnc_row(sc, level, epochs, update, horizon, hidden, n_seeds, steps) -> dict:
