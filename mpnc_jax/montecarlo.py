@@ -144,6 +144,9 @@ class MonteCarloResult(NamedTuple):
     summary: dict
     wall_seconds: float  # flying the chunks this call flew (resumed ones cost nothing)
     resumed_chunks: int = 0  # chunks read back from a ChunkStore instead of flown
+    #: one ``{"chunk", "process", "seconds"}`` per chunk flown by this call, in chunk order
+    #: (a process's first chunk includes its compile or cache load; resumed chunks are absent)
+    chunk_seconds: tuple = ()
 
 
 class ChunkStore:
@@ -288,23 +291,30 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
     resumed = [0]
 
     def chunk_out(c: int, start: int, stop: int, mesh_):
+        """(outputs, seconds flown; None when read back from the store)."""
         out = store.get(c) if store is not None else None
         if out is not None:
             resumed[0] += 1
-            return out
+            return out, None
+        t = time.perf_counter()
         out = batch_map(one_flight, setup, flight_keys(seed, start, stop), mesh_, pad_to=M)
+        secs = time.perf_counter() - t
         if store is not None:
             store.put(c, out)
-        return out
+        return out, secs
 
     t0 = time.perf_counter()
     if nproc > 1 and mesh is None:
-        outs = _distributed_chunks(chunk_out, n, M, bar)
+        outs, secs = _distributed_chunks(chunk_out, n, M, bar)
     else:
+        secs = []
         for c, start in enumerate(range(0, n, M)):
-            out = chunk_out(c, start, min(start + M, n), mesh)
+            out, t = chunk_out(c, start, min(start + M, n), mesh)
             outs.append(out)
+            secs.append(t)
             bar.update(1, crashed=int(np.sum(out["crash_code"] != 0)))
+    timing = tuple({"chunk": c, "process": c % nproc if nproc > 1 and mesh is None else 0, "seconds": t}
+                   for c, t in enumerate(secs) if t is not None)
     bar.close()
     wall = time.perf_counter() - t0
     cat = jax.tree.map(lambda *a: np.concatenate(a, axis=0), *outs)
@@ -325,7 +335,7 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         for k, v in cat["info"].items():
             r[k] = float(v[i])
         rows.append(r)
-    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall, resumed[0])
+    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall, resumed[0], timing)
 
 
 _DIST_CALLS = [0]
@@ -339,7 +349,8 @@ def _distributed_chunks(chunk_out, n: int, M: int, bar) -> list:
     run's store when there) and publishes each chunk's outputs as it finishes;
     then every process collects the others' (the coordination service's key-value
     store, :func:`mpnc_jax.distributed.fetch`: a lost process fails the call by name).
-    Returns the chunks' outputs in flight order.
+    Returns the chunks' outputs in flight order and the seconds each took to fly (None
+    for one read back from the store).
     """
     from mpnc_jax import distributed
     from mpnc_jax.sharding import batch_mesh
@@ -350,15 +361,16 @@ def _distributed_chunks(chunk_out, n: int, M: int, bar) -> list:
     mesh = batch_mesh(jax.local_devices())
     starts = list(range(0, n, M))
     outs: list = [None] * len(starts)
+    secs: list = [None] * len(starts)
     for c in range(me, len(starts), P):
-        outs[c] = chunk_out(c, starts[c], min(starts[c] + M, n), mesh)
-        distributed.publish(f"{tag}/{c}", outs[c])
+        outs[c], secs[c] = chunk_out(c, starts[c], min(starts[c] + M, n), mesh)
+        distributed.publish(f"{tag}/{c}", (outs[c], secs[c]))
         bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
     for c in range(len(starts)):
         if outs[c] is None:
-            outs[c] = distributed.fetch(f"{tag}/{c}", c % P)
+            outs[c], secs[c] = distributed.fetch(f"{tag}/{c}", c % P)
             bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
-    return outs
+    return outs, secs
 
 
 def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoints=None) -> list[str]:
@@ -382,7 +394,9 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     p = os.path.join(out_dir, "montecarlo.json")
     with open(p + ".tmp", "w") as fh:   # atomic: a kill mid-write keeps the previous file
         json.dump({"meta": meta or {}, "summary": {w: r.summary for w, r in results.items()},
-                   "wall_seconds": {w: r.wall_seconds for w, r in results.items()}, "rows": rows}, fh, indent=2)
+                   "wall_seconds": {w: r.wall_seconds for w, r in results.items()},
+                   "chunk_seconds": {w: list(r.chunk_seconds) for w, r in results.items()}, "rows": rows}, fh,
+                  indent=2)
     os.replace(p + ".tmp", p)
     files.append(p)
     p = os.path.join(out_dir, "montecarlo.csv")
