@@ -260,20 +260,6 @@ def _prepare(name, sc, mpnc_opts):
     return flight_spec(sc, ctrl), jax.random.PRNGKey(int(mpnc_opts.get("seed", 0))), not ctrl.plans
 
 
-def _import_in_background(module: str) -> None:
-    """Import ``module`` from a daemon thread (an import error surfaces later, where it is used)."""
-    import importlib
-    import threading
-
-    def load():
-        try:
-            importlib.import_module(module)
-        except Exception:  # noqa: BLE001 - the foreground import reports it
-            pass
-
-    threading.Thread(target=load, name=f"import {module}", daemon=True).start()
-
-
 def _compile_all(prepared: dict, s0) -> dict:
     """Start compiling every prepared flight; ``{name: future of compile seconds}``.
 
@@ -306,9 +292,11 @@ def _compile_all(prepared: dict, s0) -> dict:
     return futures
 
 
-def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepared=None, compiling=None):
+def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepared=None, compiling=None,
+             plotter=None):
     """Fly one controller and write its results. ``prepared``: a :func:`_prepare` result;
-    ``compiling``: a future of its compile (:func:`mpnc_jax.flight.compile_flight`), waited for."""
+    ``compiling``: a future of its compile (:func:`mpnc_jax.flight.compile_flight`), waited for;
+    ``plotter``: where the plots go (:func:`_save`)."""
     import numpy as np
 
     from mpnc_jax.flight import flight_metrics, fly
@@ -349,7 +337,7 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepar
             m["training_cost_per_update"] = {"first_epoch": np.asarray(pi["train_cost_first"]).tolist(),
                                              "last_epoch": np.asarray(pi["train_cost_last"]).tolist()}
     if out_dir:
-        _save(out_dir, name, sc, res, m, status)
+        _save(out_dir, name, sc, res, m, status, plotter)
     return res, m
 
 
@@ -419,8 +407,10 @@ def _path_plot(sc, paths, r, path, title):
                        frame=getattr(sc.task, "position_frame", "NED"), units=sc.task.position_units)
 
 
-def _save(out_dir, name, sc, res, m, status: Status):
-    """Result JSON and trajectory first (they exist once written), then the plots."""
+def _save(out_dir, name, sc, res, m, status: Status, plotter=None):
+    """Result JSON and trajectory first (they exist once written), then the plots: drawn
+    here, or handed to ``plotter`` (``plotter(fn)``, e.g. a one-thread executor's ``submit``:
+    the next flight then flies while they are drawn)."""
     import numpy as np
 
     r = res.records
@@ -433,11 +423,15 @@ def _save(out_dir, name, sc, res, m, status: Status):
     sc_ = np.asarray(r.scored)
     pos = _positions(sc, r)
     sp = m.get("speed")
-    if pos is not None and pos.shape[1] == 3:
-        _plot_safely(status, f"path3d_{name}.png", _path_plot, sc, {name: pos[sc_]}, r,
-                     os.path.join(out_dir, f"path3d_{name}.png"), f"{name}" + (f" at {sp:g}" if sp else ""))
-    _plot_safely(status, f"controls_{name}.png", _controls_plot, sc, t[sc_], {name: np.asarray(r.c)[sc_]},
-                 os.path.join(out_dir, f"controls_{name}.png"), f"Commanded controls, {name}")
+
+    def draw():
+        if pos is not None and pos.shape[1] == 3:
+            _plot_safely(status, f"path3d_{name}.png", _path_plot, sc, {name: pos[sc_]}, r,
+                         os.path.join(out_dir, f"path3d_{name}.png"), f"{name}" + (f" at {sp:g}" if sp else ""))
+        _plot_safely(status, f"controls_{name}.png", _controls_plot, sc, t[sc_], {name: np.asarray(r.c)[sc_]},
+                     os.path.join(out_dir, f"controls_{name}.png"), f"Commanded controls, {name}")
+
+    draw() if plotter is None else plotter(draw)
 
 
 def _summary_table(rows: list[dict]) -> str:
@@ -491,22 +485,23 @@ def cmd_fly(a, status: Status) -> int:
 def cmd_compare(a, status: Status) -> int:
     out = prepare_out(a.out)
     setup_jax(a, status)
-    import numpy as np
-
     import concurrent.futures
+    import importlib
 
     sc = _scenario(a, status)
     opts = _mpnc_options(a)
     prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
     status(f"compiling the programs of {', '.join(a.controllers)} concurrently")
     compiling = _compile_all(prepared, sc.s0)
-    if out:   # matplotlib's import (~0.3 s) overlaps the flights instead of following them
-        _import_in_background("mpnc_jax.plots")
+    # one thread draws every plot (matplotlib's import first, ~0.3 s) while the flights fly
+    drawer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpnc plots")
+    if out:   # an import error is reported by the first plot that needs the module
+        drawer.submit(importlib.import_module, "mpnc_jax.plots")
     rows, results = {}, {}
     waiting = {fut: n for n, fut in compiling.items()}
     for fut in concurrent.futures.as_completed(waiting):   # fly each as soon as it is compiled
         n = waiting[fut]
-        res, m = _fly_one(n, sc, out, opts, status, prepared=prepared[n], compiling=fut)
+        res, m = _fly_one(n, sc, out, opts, status, prepared=prepared[n], compiling=fut, plotter=drawer.submit)
         rows[n] = m
         results[n] = res
         if out:   # the side-by-side file grows with every finished flight
@@ -529,27 +524,36 @@ def cmd_compare(a, status: Status) -> int:
     for line in crashes:
         print(f"\n{line}")
     if out:
-        from mpnc_jax import plots
-
-        t = np.arange(sc.n_steps) * sc.plant.dt
-        scored = {n: np.asarray(r.records.scored) for n, r in results.items()}
-        idx = sc.task.position_index
-        first = next(iter(results.values())).records
-        if idx is not None and len(idx) == 3:
-            paths = {n: _positions(sc, r.records)[scored[n]] for n, r in results.items()}
-            _plot_safely(status, "path3d_compare.png", _path_plot, sc, paths, first,
-                         os.path.join(out, "path3d_compare.png"), "Position in the XYZ space")
-        _plot_safely(status, "controls_compare.png", _controls_plot, sc, t,
-                     {n: np.asarray(r.records.c)[scored[n]] for n, r in results.items()},
-                     os.path.join(out, "controls_compare.png"), "Commanded controls")
-        if idx is not None:
-            pe = {n: np.linalg.norm(np.asarray(r.records.e)[scored[n]][:, list(idx)], axis=1)
-                  for n, r in results.items()}
-            _plot_safely(status, "errors_compare.png", plots.plot_errors, t, pe,
-                         os.path.join(out, "errors_compare.png"), units=sc.task.position_units)
+        drawer.submit(_plot_safely, status, "the comparison plots", _compare_plots, sc, results, out, status)
+    drawer.shutdown(wait=True)   # every plot is written (or its failure reported) before the timeline
+    if out:
         _write_timeline(out, status, a.argv)
         print(f"\nwrote {out}/compare.json, result_*.json, trajectory_*.npz and plots")
     return EXIT_CRASHED if crashes else EXIT_OK
+
+
+def _compare_plots(sc, results: dict, out: str, status: Status) -> None:
+    """The side-by-side plots of :func:`cmd_compare` (each failure reported, the rest kept)."""
+    import numpy as np
+
+    from mpnc_jax import plots
+
+    t = np.arange(sc.n_steps) * sc.plant.dt
+    scored = {n: np.asarray(r.records.scored) for n, r in results.items()}
+    idx = sc.task.position_index
+    first = next(iter(results.values())).records
+    if idx is not None and len(idx) == 3:
+        paths = {n: _positions(sc, r.records)[scored[n]] for n, r in results.items()}
+        _plot_safely(status, "path3d_compare.png", _path_plot, sc, paths, first,
+                     os.path.join(out, "path3d_compare.png"), "Position in the XYZ space")
+    _plot_safely(status, "controls_compare.png", _controls_plot, sc, t,
+                 {n: np.asarray(r.records.c)[scored[n]] for n, r in results.items()},
+                 os.path.join(out, "controls_compare.png"), "Commanded controls")
+    if idx is not None:
+        pe = {n: np.linalg.norm(np.asarray(r.records.e)[scored[n]][:, list(idx)], axis=1)
+              for n, r in results.items()}
+        _plot_safely(status, "errors_compare.png", plots.plot_errors, t, pe,
+                     os.path.join(out, "errors_compare.png"), units=sc.task.position_units)
 
 
 def cmd_trim(a, status: Status) -> int:

@@ -123,6 +123,7 @@ def _aval_key(leaf) -> tuple:
 
 
 _AOT_CACHE: dict = {}
+_AOT_PENDING: dict = {}   # key -> Event set when the call compiling that key is done
 _AOT_LOCK = threading.Lock()
 
 
@@ -158,22 +159,41 @@ def aot(jitted, *args, on_lowered: Callable[[], None] | None = None) -> tuple[An
     may run concurrently (XLA compiles without the GIL). ``on_lowered``: called
     (no arguments) once the program is traced and lowered, i.e. when this call
     stops needing the GIL (at once on a cache hit): a driver can then start
-    tracing the next program while XLA compiles this one.
+    tracing the next program while XLA compiles this one. A call for a key that
+    another thread is compiling waits for that compile instead of repeating it (its
+    ``compile_seconds`` is the wait; it compiles itself if that compile failed), so a
+    program can be compiled ahead in a worker thread, e.g. on placeholder values of
+    the right shapes while the real ones are still being computed.
     """
     key = _aot_key(jitted, args)
-    with _AOT_LOCK:
-        hit = _AOT_CACHE.get(key)
-    if hit is not None:
-        if on_lowered is not None:
-            on_lowered()
-        return hit[1], 0.0
     t0 = time.perf_counter()
-    lowered = jitted.lower(*args)
-    if on_lowered is not None:
-        on_lowered()
-    compiled = lowered.compile()
-    seconds = time.perf_counter() - t0
-    with _AOT_LOCK:
-        # keep ``jitted`` alive with its executable so that id() cannot be reused
-        _AOT_CACHE.setdefault(key, (jitted, compiled))
+    waited = False
+    while True:
+        with _AOT_LOCK:
+            hit = _AOT_CACHE.get(key)
+            pending = None if hit is not None else _AOT_PENDING.get(key)
+            if hit is None and pending is None:
+                _AOT_PENDING[key] = threading.Event()   # this call compiles it
+        if hit is not None:
+            if on_lowered is not None and not waited:
+                on_lowered()
+            return hit[1], (time.perf_counter() - t0) if waited else 0.0
+        if pending is None:
+            break
+        if on_lowered is not None and not waited:
+            on_lowered()   # waiting needs no GIL
+        waited = True
+        pending.wait()
+    try:
+        lowered = jitted.lower(*args)
+        if on_lowered is not None and not waited:
+            on_lowered()
+        compiled = lowered.compile()
+        seconds = time.perf_counter() - t0
+        with _AOT_LOCK:
+            # keep ``jitted`` alive with its executable so that id() cannot be reused
+            _AOT_CACHE.setdefault(key, (jitted, compiled))
+    finally:
+        with _AOT_LOCK:
+            _AOT_PENDING.pop(key).set()
     return compiled, seconds

@@ -26,7 +26,6 @@ in flight).
 from __future__ import annotations
 
 import abc
-import functools
 import time
 from typing import Any, NamedTuple
 
@@ -36,6 +35,7 @@ import numpy as np
 
 from mpnc_jax import pytree
 from mpnc_jax.control.controller import Controller
+from mpnc_jax.digest import source_digest
 from mpnc_jax.flight import FlightSpec, crash_reason, fly, fly_scan, metrics
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.progress import Progress
@@ -201,25 +201,8 @@ def settings_key(settings: dict, *extra_sources) -> str:
 
     h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=repr).encode())
     h.update(f"{mpnc_jax.__version__} {jax.__version__} {bool(jax.config.jax_enable_x64)}".encode())
-    h.update(_source_digest(tuple(str(x) for x in extra_sources)))
+    h.update(source_digest(tuple(str(x) for x in extra_sources)))
     return h.hexdigest()[:24]
-
-
-@functools.lru_cache(maxsize=None)
-def _source_digest(extra_sources: tuple) -> bytes:
-    """SHA-256 of every mpnc_jax module's path and source, then of ``extra_sources``'
-    (read once per process: the CLI keys every wind level with it)."""
-    import hashlib
-    from pathlib import Path
-
-    import mpnc_jax
-
-    h = hashlib.sha256()
-    root = Path(mpnc_jax.__file__).resolve().parent
-    for f in sorted(root.rglob("*.py")) + [Path(x) for x in extra_sources]:
-        h.update(str(f.relative_to(root) if f.is_relative_to(root) else f.name).encode())
-        h.update(f.read_bytes())
-    return h.digest()
 
 
 def summary_stats(rows: list) -> dict:

@@ -91,13 +91,17 @@ class Scenario(NamedTuple):
 
 def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int, s0=None, truth=None,
                    monitor=None, features: Callable = concat_features, z_scale=1.0, optimizer=None,
-                   mpnc_defaults: dict | None = None, status=None) -> Scenario:
+                   mpnc_defaults: dict | None = None, status=None, cache_dir=None) -> Scenario:
     """A :class:`Scenario` with its LQ gain designed; checks shapes (``ValueError``).
 
     ``s0``: initial truth state (default: ``truth`` is ``model`` and ``s0`` its
     ``s_trim`` if it has one, else zeros). ``truth`` defaults to ``model``;
     ``monitor`` to a :class:`~mpnc_jax.systems.envelope.CrashMonitor` that ends a
     flight only on non-finite states. ``status``: optional callable told each phase.
+    ``cache_dir``: optional directory where the LQ gain is kept across processes
+    (``lq-<key>.npy``, keyed by the model's structure and values, the initial state, the
+    weights and the source of mpnc_jax and of the model's and truth's modules); a later
+    build with the same key loads the gain, bit for bit, instead of designing it again.
     Raises ``ValueError`` when the LQ design pair at the initial state is not
     stabilizable for the weights.
     """
@@ -114,10 +118,7 @@ def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int
     # the shape contract of the pieces, checked once here (FlightSpec does it again per flight)
     FlightSpec(truth=truth, model=model, controller=LQController(K=jnp.zeros((model.n_u, model.n_x))),
                task=task, weights=weights, monitor=monitor, n_steps=int(n_steps))
-    if status is not None:
-        status("designing the LQ gain at the initial state")
-    x0 = _initial_x(model, truth, s0)
-    K = design_lq_gain(model, x0, weights.Q, weights.R)
+    K = _lq_gain_cached(model, truth, s0, weights, cache_dir, status)
     return Scenario(name, model, truth, task, weights, monitor, s0, int(n_steps), K, features,
                     jnp.asarray(z_scale), optimizer, dict(mpnc_defaults or {}))
 
@@ -125,6 +126,45 @@ def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int
 @jax.jit
 def _initial_x(model, truth, s0):
     return model.observe(truth.measure(s0))
+
+
+def _lq_gain_cached(model, truth, s0, weights: CostWeights, cache_dir, status):
+    """:func:`design_lq_gain` at the initial controller state, through ``cache_dir`` when given."""
+    import os
+
+    path = None
+    if cache_dir is not None:
+        import hashlib
+        import inspect
+
+        from mpnc_jax.digest import source_digest, tree_digest
+
+        mods = sorted({f for f in (inspect.getsourcefile(type(model)), inspect.getsourcefile(type(truth)))
+                       if f is not None})
+        h = hashlib.sha256(f"{jax.__version__} {type(model).__qualname__} {type(truth).__qualname__}".encode())
+        h.update(source_digest(tuple(mods)))
+        h.update(tree_digest(model, truth, s0, weights.Q, weights.R))
+        path = os.path.join(cache_dir, f"lq-{h.hexdigest()[:32]}.npy")
+        try:
+            K = np.load(path)
+            if K.shape == (model.n_u, model.n_x) and np.all(np.isfinite(K)):
+                if status is not None:
+                    status(f"LQ gain at the initial state from the cache ({path})")
+                return jnp.asarray(K)
+        except (OSError, ValueError):
+            pass   # absent or unreadable: design it again
+    if status is not None:
+        status("designing the LQ gain at the initial state")
+    K = design_lq_gain(model, _initial_x(model, truth, s0), weights.Q, weights.R)
+    if path is not None:
+        try:
+            os.makedirs(cache_dir, exist_ok=True)
+            tmp = f"{path}.{os.getpid()}.tmp.npy"
+            np.save(tmp, np.asarray(K))
+            os.replace(tmp, path)
+        except OSError:
+            pass   # a read-only cache costs only the next design
+    return K
 
 
 def default_optimizer(model, weights: CostWeights, horizon: int, u_scale=None) -> Optimizer:

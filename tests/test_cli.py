@@ -43,7 +43,7 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     assert "sdre" in cap.out and "cost" in cap.out
     # status lines say what the set-up is doing (the hover trim may already be cached in this
     # test process, so its lines are not required here)
-    for phrase in ("compilation cache: off", "designing the hover LQ gain", "compiling"):
+    for phrase in ("compilation cache: off", "designing the LQ gain", "compiling"):
         assert phrase in cap.err, phrase
     res = json.loads((out / "result.json").read_text())
     for k in ("system", "controller", "speed", "cost", "crashed", "crash_time_s", "rms_position_error",

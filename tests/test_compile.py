@@ -49,6 +49,67 @@ def test_aot_reuses_the_executable_for_the_same_shapes():
     assert first > 0.0 and again == 0.0 and other > 0.0
 
 
+def test_aot_call_for_a_key_being_compiled_waits_for_that_compile_instead_of_repeating_it():
+    import threading
+
+    lowered_calls = []
+    f = mcompile.jit(lambda x: jnp.sin(x) * 2.0)
+    real_lower = f.lower
+    started, release = threading.Event(), threading.Event()
+
+    class SlowLower:   # the first lowering blocks until released, so a second caller arrives mid-compile
+        def __getattr__(self, name):
+            return getattr(f, name)
+
+        def lower(self, *args):
+            lowered_calls.append(1)
+            started.set()
+            release.wait(30)
+            return real_lower(*args)
+
+    g = SlowLower()
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("first", mcompile.aot(g, jnp.ones(3))))
+    t.start()
+    assert started.wait(30)
+    told = []
+    waiter = threading.Thread(target=lambda: out.setdefault("second", mcompile.aot(g, jnp.zeros(3),
+                                                                                  on_lowered=lambda: told.append(1))))
+    waiter.start()
+    waiter.join(0.5)
+    assert waiter.is_alive() and told == [1]   # waiting, told at once that it needs no GIL
+    release.set()
+    t.join(30)
+    waiter.join(30)
+    assert len(lowered_calls) == 1             # compiled once
+    assert out["second"][0] is out["first"][0] and out["second"][1] > 0.0   # the wait is its compile time
+    np.testing.assert_allclose(np.asarray(out["second"][0](jnp.zeros(3))), 0.0)
+
+
+def test_aot_compile_failure_lets_the_next_call_compile():
+    f = mcompile.jit(lambda x: x.reshape(7))   # lowering fails for a 3-vector
+    for _ in range(2):                           # the failed key is not left pending (no hang)
+        with pytest.raises(Exception):
+            mcompile.aot(f, jnp.ones(3))
+    assert mcompile.aot(f, jnp.ones(7))[1] > 0.0
+
+
+def test_lq_design_precompiled_on_placeholder_values_is_the_design_of_the_real_plant():
+    from mpnc_jax.control import feedback
+    from mpnc_jax.control.lqr import dlqr
+
+    w = CostWeights.bryson([0.5, 1.0], [2.0])
+    x0 = jnp.zeros(2)
+    # compiled on a plant with other values of the same shapes, then designed on the real one
+    assert feedback.precompile_lq_gain(DoubleIntegrator(a=jnp.asarray(123.0)), w.Q, w.R) > 0.0
+    real = DoubleIntegrator(a=jnp.asarray(0.2))
+    assert mcompile.is_compiled(feedback._lq_gain, real, x0, jnp.asarray(w.Q), jnp.asarray(w.R))
+    K = feedback.design_lq_gain(real, x0, w.Q, w.R)
+    Phi, Gamma = real.sdc(x0)
+    K_ref = dlqr(Phi, Gamma, w.Q, w.R)[0]   # the same design through an uncompiled path
+    np.testing.assert_allclose(np.asarray(K), np.asarray(K_ref), rtol=1e-10, atol=1e-12)
+
+
 class CountingLQ(Controller):
     """u = -K e, reporting every executed plan and act to a host callback (counts runs, not traces)."""
 

@@ -122,3 +122,36 @@ def test_default_rates_stay_inside_their_bounds_for_a_wide_control_box():
     assert hp["min_rate"] <= hp["learning_rate"] <= hp["max_rate"] and hp["learning_rate"] < 1e-8
     state = opt.build().init({"w": jnp.zeros(3)})
     np.testing.assert_allclose(np.asarray(state[0].rates["w"]), hp["learning_rate"], rtol=1e-12)
+
+
+def test_lq_gain_cache_returns_the_designed_gain_bit_for_bit_and_is_keyed_by_the_inputs(tmp_path, monkeypatch):
+    import mpnc_jax.scenario as scenario
+
+    plant = DoubleIntegrator(a=jnp.asarray(0.0))
+    task = SetpointTask(jnp.array([1.0, 0.0]))
+    w = CostWeights.bryson([0.5, 1.0], [2.0])
+    lines = []
+
+    def build(weights=w, p=plant):
+        return build_scenario("di", p, task, weights, n_steps=10, s0=jnp.zeros(2), cache_dir=str(tmp_path),
+                              status=lines.append)
+
+    K = np.asarray(build().lq_gain)
+    files = list(tmp_path.glob("lq-*.npy"))
+    assert len(files) == 1 and "designing the LQ gain" in lines[-1]
+    # the same inputs: read back, no design (a design now would fail the test)
+    real = scenario.design_lq_gain
+    monkeypatch.setattr(scenario, "design_lq_gain", lambda *a: pytest.fail("designed again on a cache hit"))
+    K2 = np.asarray(build().lq_gain)
+    assert K2.tobytes() == K.tobytes() and "from the cache" in lines[-1]
+    # other weights, or another plant value: another key, designed afresh
+    monkeypatch.setattr(scenario, "design_lq_gain", real)
+    w2 = CostWeights.bryson([0.5, 1.0], [0.5])
+    K3 = np.asarray(build(w2).lq_gain)
+    assert not np.allclose(K3, K) and "designing" in lines[-1]
+    build(p=DoubleIntegrator(a=jnp.asarray(0.3)))
+    assert "designing" in lines[-1] and len(list(tmp_path.glob("lq-*.npy"))) == 3
+    # an unreadable entry is designed again (and overwritten), never trusted
+    files[0].write_bytes(b"not an array")
+    assert np.asarray(build().lq_gain).tobytes() == K.tobytes() and "designing" in lines[-1]
+    assert np.load(files[0]).tobytes() == K.tobytes()

@@ -138,3 +138,23 @@ def test_trim_bad_input(params):
         H.trim(params, float("nan"), 100.0)
     with pytest.raises(ValueError):
         H.trim(params, -5.0, 100.0)
+
+
+def test_hover_plant_runs_work_ahead_while_trimming_only_on_a_cache_miss_and_the_placeholder_matches(tmp_path):
+    import threading
+
+    from mpnc_jax import compile as mcompile
+    from mpnc_jax.systems.helicopter.plant import hover_plant, placeholder_plant
+
+    ran = []
+    ahead = lambda: ran.append(threading.current_thread().name)  # noqa: E731
+    real = hover_plant(cache_dir=str(tmp_path), while_trimming=ahead)
+    for _ in range(100):
+        if ran:
+            break
+        threading.Event().wait(0.05)
+    assert len(ran) == 1 and ran[0] != threading.main_thread().name   # in its own thread
+    hover_plant(cache_dir=str(tmp_path), while_trimming=ahead)        # from the cache: nothing to overlap
+    assert len(ran) == 1
+    # programs compiled ahead on the placeholder are the real plant's (same structure, shapes, dtypes)
+    assert mcompile._aot_key(None, (placeholder_plant(),)) == mcompile._aot_key(None, (real,))

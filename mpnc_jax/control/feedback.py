@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mpnc_jax.compile import aot
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.linalg.riccati import solve_dare_certified
 from mpnc_jax.control.sdre import SDRE
@@ -22,16 +23,33 @@ def _lq_gain(plant, x, Q, R):
 
 
 def design_lq_gain(plant, x_design, Q, R):
-    """Constant discrete LQ gain ``K (n_u, n_x)`` on ``plant.sdc(x_design)``.
+    """Constant discrete LQ gain ``K (n_u, n_x)`` on ``plant.sdc(x_design)`` (eager; float64
+    when ``jax_enable_x64`` is on, as the toolkit's set-up makes it).
 
     For a continuous SDC this is the LQ design on the Jacobian at ``x_design``
     when the SDC is evaluated at the design point (A(x0) x0 = f(x0) family).
-    Raises ``ValueError`` when the design pair has no stabilizing solution.
+    Raises ``ValueError`` when the design pair has no stabilizing solution. The
+    program is compiled once per process and shapes (:func:`mpnc_jax.compile.aot`;
+    :func:`precompile_lq_gain` compiles it ahead).
     """
-    K = _lq_gain(plant, jnp.asarray(x_design), jnp.asarray(Q), jnp.asarray(R))
+    args = (plant, jnp.asarray(x_design), jnp.asarray(Q), jnp.asarray(R))
+    K = aot(_lq_gain, *args)[0](*args)
     if not bool(jnp.all(jnp.isfinite(K))):
         raise ValueError("LQ design failed: (Phi, Gamma) at x_design is not stabilizable/detectable for Q, R")
     return K
+
+
+def precompile_lq_gain(plant, Q, R) -> float:
+    """Compile :func:`design_lq_gain`'s program for ``plant``'s shapes and the weights;
+    returns the compile seconds (0 when already compiled).
+
+    ``plant`` may hold placeholder values of the right shapes and dtypes (only its
+    structure, shapes and static fields matter), so a plant package can compile the
+    design in a worker thread while it is still trimming the real plant; the later
+    :func:`design_lq_gain` then runs the executable (or waits for that compile).
+    """
+    x = jnp.zeros(plant.n_x, dtype=jnp.result_type(float))
+    return aot(_lq_gain, plant, x, jnp.asarray(Q), jnp.asarray(R))[1]
 
 
 class LQController(Controller):

@@ -121,14 +121,17 @@ def _plant_key(params: HelicopterParams, altitude_ft: float) -> str:
 
 
 def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100.0, *, status=None,
-                cache_dir=None) -> HelicopterPlant:
+                cache_dir=None, while_trimming=None) -> HelicopterPlant:
     """Trim at hover at ``altitude_ft`` and build the plant (eager; needs float64).
 
     ``status``: optional callable told one line per phase (trimming, linearizing).
     ``cache_dir``: optional directory where the trim and the linearization are kept
     (``helicopter-hover-<key>.npz``, keyed by the parameters, the altitude and the code and
     JAX versions); a later call with the same key loads them, bit for bit, instead of
-    trimming again.
+    trimming again. ``while_trimming``: optional callable run in a daemon thread while
+    the trim runs (not on a cache hit), e.g. compiling later set-up programs ahead on
+    placeholder values (:func:`placeholder_plant`); its errors are ignored (the
+    foreground work that needs it reports them).
     """
     import os
 
@@ -146,6 +149,16 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
                 return plant
             except Exception:  # noqa: BLE001 - any unreadable entry (truncated zip, ...): trim again, overwrite
                 pass
+    if while_trimming is not None:
+        import threading
+
+        def ahead():
+            try:
+                while_trimming()
+            except Exception:  # noqa: BLE001 - the foreground design reports any real error
+                pass
+
+        threading.Thread(target=ahead, name="mpnc_jax ahead of trim", daemon=True).start()
     tr = trim(params, 0.0, altitude_ft, status=status)
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
@@ -166,6 +179,14 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
         except OSError:
             pass   # a read-only cache costs only the next trim
     return plant
+
+
+def placeholder_plant(params: HelicopterParams | None = None) -> HelicopterPlant:
+    """A plant of :func:`hover_plant`'s structure, shapes and dtypes with zero trim values:
+    for compiling programs ahead of the trim (their results on it mean nothing)."""
+    params = HelicopterParams() if params is None else params
+    z = lambda *shape: jnp.zeros(shape, dtype=jnp.result_type(float))  # noqa: E731
+    return HelicopterPlant(params=params, c_trim=z(truth.N_U), s_trim=z(truth.N_STATE), B_r=z(12, truth.N_U))
 
 
 @functools.partial(jax.jit, static_argnames="keep")

@@ -23,7 +23,8 @@ from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.scenario import CONTROLLERS as GENERIC_CONTROLLERS
 from mpnc_jax.scenario import Scenario, build_scenario, flight_spec, make_controller, mpnc_controller  # noqa: F401
 from mpnc_jax.systems.helicopter.path import PathTask, n_samples, paper_path
-from mpnc_jax.systems.helicopter.plant import HelicopterCrashMonitor, HelicopterPlant, hover_plant
+from mpnc_jax.control.feedback import precompile_lq_gain
+from mpnc_jax.systems.helicopter.plant import HelicopterCrashMonitor, HelicopterPlant, hover_plant, placeholder_plant
 
 CONTROLLERS = GENERIC_CONTROLLERS
 
@@ -64,22 +65,24 @@ def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plan
     otherwise). The hover plant (trim + quasi-steady control linearization) is
     cached per altitude within the process. ``status``: optional callable told one
     line per set-up phase (trimming, linearizing, designing). ``cache_dir``: where the
-    trimmed hover plant is kept across processes (:func:`hover_plant`).
+    trimmed hover plant (:func:`hover_plant`) and the hover LQ gain
+    (:func:`~mpnc_jax.scenario.build_scenario`) are kept across processes.
     """
     check_speed(speed)
+    weights = default_weights() if weights is None else weights
     if plant is None:
         if altitude_ft not in _PLANT_CACHE:
-            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status, cache_dir=cache_dir)
+            # the hover LQ design compiles on the other core while the trim runs
+            ahead = lambda: precompile_lq_gain(placeholder_plant(), weights.Q, weights.R)  # noqa: E731
+            _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status, cache_dir=cache_dir,
+                                                    while_trimming=ahead)
         plant = _PLANT_CACHE[altitude_ft]
     path = paper_path(speed)
     task = PathTask(path=path, trim_attitude=plant.trim_attitude, dt=plant.dt)
     s0 = _start_state(plant, path)
-    weights = default_weights() if weights is None else weights
-    if status is not None:
-        status("designing the hover LQ gain")
     return build_scenario("helicopter", plant, task, weights, n_steps=n_samples(path, plant.dt), s0=s0,
                           monitor=HelicopterCrashMonitor(), features=helicopter_features, z_scale=Z_SCALE,
-                          optimizer=HELICOPTER_OPTIMIZER)
+                          optimizer=HELICOPTER_OPTIMIZER, status=status, cache_dir=cache_dir)
 
 
 #: Controller-vector indices (ARCHITECTURE.md order u, w, q, theta, v, p, phi, r, psi, x, y, z).
