@@ -11,13 +11,14 @@ one would fly nothing). It reports the flying wall time (``wall_seconds`` in
 montecarlo.json: process 0's chunks plus the exchange) and the whole command's wall time
 (process start-up, trim and design included). Both runs give the same rows (checked).
 
-It also reports the steady state: each process's first chunk (which includes compiling
-or loading its programs) apart from its later chunks, and ``efficiency_steady`` =
-(flights per second of the later chunks, summed over processes) / (2 x the 1-process
-figure). The two differ on CPU because JAX writes persistent-cache entries from process
-0 only and a CPU cache key includes the device assignment: process 1's programs (device
-1) are compiled afresh in every job (``first_chunk_s`` shows it). Every process needs at
-least two chunks for the steady-state figure (default 8 chunks of 16).
+It also reports what the walls are made of: each process's compile of the chunk program
+(``compile_s``; a process compiles before it claims any chunk, and claims the next
+unflown chunk whenever it is free), the median seconds per chunk and chunks flown per
+process, and ``efficiency_steady`` = (flights per second while flying, summed over the
+processes that flew) / (2 x the 1-process figure). The walls and the steady state differ
+on CPU because JAX writes persistent-cache entries from process 0 only and a CPU cache
+key includes the device assignment: process 1's programs (device 1) are compiled afresh
+in every job, so it joins late and small jobs gain little from it.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ import time
 
 def options(quick: bool = False) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks distributed", add_help=False)
-    p.add_argument("--n", type=int, default=16 if quick else 128, help="flights (default 128; quick 16)")
+    p.add_argument("--n", type=int, default=16 if quick else 512, help="flights (default 512; quick 16)")
     p.add_argument("--chunk", type=int, default=4 if quick else 16, help="flights per chunk (default 16; quick 4)")
     p.add_argument("--steps", type=int, default=40 if quick else None, help="samples per flight (default all)")
     return p
@@ -57,7 +58,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         costs[procs] = [(r["cost"], r["crash_code"]) for r in res["rows"]]
         rows.append({"processes": procs, "flights": a.n, "chunk": a.chunk,
                      "fly_s": res["wall_seconds"]["moderate"], "command_s": wall,
-                     **_steady(res["chunk_seconds"]["moderate"], a.chunk)})
+                     **_steady(res["chunk_seconds"]["moderate"], res["compile_seconds"]["moderate"], a.chunk)})
     t1, t2 = rows[0], rows[1]
     for key in ("fly_s", "command_s"):
         t2[f"efficiency_{key}"] = t1[key] / (2 * t2[key])
@@ -65,22 +66,24 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         t2["efficiency_steady"] = t2["steady_flights_per_s"] / (2 * t1["steady_flights_per_s"])
     t2["identical_rows"] = costs[1] == costs[2]
     load = os.getloadavg()[0]
-    return {"rows": rows, "columns": ["processes", "flights", "chunk", "fly_s", "command_s", "first_chunk_s",
-                                      "later_chunk_s", "steady_flights_per_s", "efficiency_fly_s",
+    return {"rows": rows, "columns": ["processes", "flights", "chunk", "fly_s", "command_s", "compile_s",
+                                      "chunks_flown", "chunk_s", "steady_flights_per_s", "efficiency_fly_s",
                                       "efficiency_command_s", "efficiency_steady", "identical_rows"],
             "notes": [f"efficiency = t_1 / (2 t_2); load average at the end {load:.1f} on {os.cpu_count()} cores "
                       "(other sessions share the machine)"]}
 
 
-def _steady(chunk_seconds: list, chunk: int) -> dict:
-    """Per process: its first chunk's seconds, the median of its later chunks', and the
-    flights per second of the later chunks summed over processes (None without any)."""
+def _steady(chunk_seconds: list, compile_seconds: list, chunk: int) -> dict:
+    """Per process: compile seconds, chunks flown, median seconds per chunk; and the flights
+    per second while flying, summed over the processes that flew (None without any)."""
     by: dict = {}
     for t in chunk_seconds:
         by.setdefault(t["process"], []).append(t["seconds"])
-    later = {p: v[1:] for p, v in by.items()}
-    rate = sum(len(v) * chunk / sum(v) for v in later.values() if v) if all(later.values()) else None
-    fmt = lambda xs: "/".join(f"{x:.2f}" for x in xs)  # noqa: E731
-    return {"first_chunk_s": fmt([v[0] for _, v in sorted(by.items())]),
-            "later_chunk_s": fmt([sorted(v)[len(v) // 2] for _, v in sorted(later.items()) if v]),
+    procs = sorted({c["process"] for c in compile_seconds} | set(by))
+    rate = sum(len(v) * chunk / sum(v) for v in by.values() if v) if by else None
+    fmt = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+    comp = {c["process"]: c["seconds"] for c in compile_seconds}
+    return {"compile_s": "/".join(fmt(comp.get(p)) for p in procs),
+            "chunks_flown": "/".join(str(len(by.get(p, []))) for p in procs),
+            "chunk_s": "/".join(fmt(sorted(by[p])[len(by[p]) // 2] if by.get(p) else None) for p in procs),
             "steady_flights_per_s": rate}

@@ -22,11 +22,13 @@ own ``jax.local_devices()``.
 How results meet (see README, "Beyond one machine"):
 
 * Monte Carlo (:func:`mpnc_jax.montecarlo.run_montecarlo` when ``jax.process_count() > 1``):
-  chunks of ``chunk`` flights are dealt round-robin; after each round the chunks' outputs
-  (fixed shapes) are gathered on every process with ``process_allgather`` over gloo; only
+  each process claims the next unflown chunk of ``chunk`` flights whenever it is free
+  (:func:`claim`, the coordination service's atomic counter: a process still compiling
+  takes fewer), publishes each finished chunk's outputs in the coordination service's
+  key-value store (:func:`publish`) and collects the others' (:func:`fetch`); only
   process 0 writes files. Flight ``i`` keeps its key ``fold_in(PRNGKey(seed), i)`` and
-  its chunk keeps its compiled shape, so the rows equal the 1-process run's with the same
-  ``chunk`` exactly.
+  chunk ``c`` always holds the same flights with the same compiled shape, whoever flies
+  it, so the rows equal the 1-process run's with the same ``chunk`` exactly.
 * Benchmark grids (``python -m benchmarks grid``): configurations are dealt round-robin;
   each process compiles and flies only its own and appends each finished row to the one
   row store ``OUT/grid.jsonl`` (a shared-filesystem handoff: appends are serialized with
@@ -236,16 +238,42 @@ def _alive_count(c, p: int) -> int | None:
         return None
 
 
-def fetch(key: str, owner: int, timeout: float | None = None):
+def claim(counter: str) -> int:
+    """The next value of the job-wide counter ``counter``: 0, 1, 2, ... over all processes
+    together, each value handed to exactly one caller (the coordination service's atomic
+    increment). Work items claimed this way go to whichever process is free first."""
+    return int(_client().key_value_increment(f"mpnc_jax/{counter}", 1)) - 1
+
+
+def try_fetch(key: str, default=None):
+    """What some process published under ``key``, or ``default`` when nothing is there yet."""
+    import pickle
+
+    try:
+        return pickle.loads(_client().key_value_try_get_bytes(f"mpnc_jax/{key}"))
+    except Exception:  # noqa: BLE001 - NOT_FOUND
+        return default
+
+
+def fetch(key: str, owner: int | None, timeout: float | None = None):
     """The object process ``owner`` published under ``key``; waits as long as ``owner`` is alive.
 
     ``owner`` counts as lost (:class:`ProcessFailure`, naming it) when its heartbeat
     counter has not moved for ``timeout`` seconds (default: the job's process timeout).
+    ``owner`` None (not known to this process): waits as long as every process is alive,
+    which the job's watchdog checks (:func:`initialize`).
     """
     import pickle
 
     c = _client()
     timeout = _TIMEOUT if timeout is None else float(timeout)
+    if owner is None:
+        while True:
+            try:
+                return pickle.loads(c.blocking_key_value_get_bytes(f"mpnc_jax/{key}", _POLL_MS))
+            except Exception as err:  # noqa: BLE001 - DEADLINE_EXCEEDED: not there yet
+                if "DEADLINE_EXCEEDED" not in str(err) and "timed out" not in str(err).lower():
+                    raise ProcessFailure(f"waiting for {key}: {str(err).splitlines()[0]}") from err
     last, since = _alive_count(c, owner), time.monotonic()
     while True:
         try:

@@ -39,7 +39,7 @@ from mpnc_jax.digest import source_digest
 from mpnc_jax.flight import FlightSpec, crash_reason, fly, fly_scan, metrics
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.progress import Progress
-from mpnc_jax.sharding import batch_map
+from mpnc_jax.sharding import batch_compile, batch_map
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
 
 #: Controller names the CLI offers for Monte Carlo (``mpnc-frozen``: trained on the
@@ -145,8 +145,12 @@ class MonteCarloResult(NamedTuple):
     wall_seconds: float  # flying the chunks this call flew (resumed ones cost nothing)
     resumed_chunks: int = 0  # chunks read back from a ChunkStore instead of flown
     #: one ``{"chunk", "process", "seconds"}`` per chunk flown by this call, in chunk order
-    #: (a process's first chunk includes its compile or cache load; resumed chunks are absent)
+    #: (resumed chunks are absent); the compile is not in it, see ``compile_seconds``
     chunk_seconds: tuple = ()
+    #: one ``{"process", "seconds"}`` per process: compiling (or loading from the persistent
+    #: cache) the chunk program ahead of its first chunk (0 when nothing was left to fly;
+    #: None for a process still compiling when the others had flown every chunk)
+    compile_seconds: tuple = ()
 
 
 class ChunkStore:
@@ -168,6 +172,12 @@ class ChunkStore:
         import os
 
         return os.path.join(self.dir, f"chunk-{int(c):06d}.pkl")
+
+    def has(self, c: int) -> bool:
+        """Whether chunk ``c``'s file exists (cheap; :meth:`get` may still find it unreadable)."""
+        import os
+
+        return os.path.exists(self._path(c))
 
     def get(self, c: int):
         """Chunk ``c``'s outputs (dict of numpy arrays) or None."""
@@ -240,8 +250,8 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         init key, e.g. the MPNC network initialization, shared by all flights).
       chunk: flights per compiled call (default: all ``n``); ``1 <= chunk <= n``.
       mesh: ``jax.sharding.Mesh`` with axis ``"batch"`` (default: all devices; in a
-        ``jax.distributed`` job of several processes, chunks are dealt round-robin over
-        the processes, each flying on its local devices, and every process returns all
+        ``jax.distributed`` job of several processes, each process claims the next unflown
+        chunk whenever it is free and flies it on its local devices, and every process returns all
         rows: :mod:`mpnc_jax.distributed`; default chunk there ``ceil(n / processes)``).
       n_steps: samples per flight (default: the scenario's).
       store: optional :class:`ChunkStore` (its key must include ``n``, ``chunk`` and
@@ -273,6 +283,10 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
     outs = []
     resumed = [0]
 
+    def compile_chunks(mesh_) -> float:
+        """Compile the chunk program ahead (chunk 0's shapes: every chunk's, padded to M)."""
+        return batch_compile(one_flight, setup, flight_keys(seed, 0, min(M, n)), mesh_, pad_to=M)
+
     def chunk_out(c: int, start: int, stop: int, mesh_):
         """(outputs, seconds flown; None when read back from the store)."""
         out = store.get(c) if store is not None else None
@@ -286,17 +300,19 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
             store.put(c, out)
         return out, secs
 
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()   # the wall time includes the compile
+    missing = store is None or not all(store.has(c) for c in range(-(-n // M)))
     if nproc > 1 and mesh is None:
-        outs, secs = _distributed_chunks(chunk_out, n, M, bar)
+        outs, secs, owner, compiled = _distributed_chunks(chunk_out, compile_chunks if missing else None, n, M, bar)
     else:
-        secs = []
+        secs, owner = [], None
+        compiled = [{"process": 0, "seconds": compile_chunks(mesh) if missing else 0.0}]
         for c, start in enumerate(range(0, n, M)):
             out, t = chunk_out(c, start, min(start + M, n), mesh)
             outs.append(out)
             secs.append(t)
             bar.update(1, crashed=int(np.sum(out["crash_code"] != 0)))
-    timing = tuple({"chunk": c, "process": c % nproc if nproc > 1 and mesh is None else 0, "seconds": t}
+    timing = tuple({"chunk": c, "process": 0 if owner is None else owner[c], "seconds": t}
                    for c, t in enumerate(secs) if t is not None)
     bar.close()
     wall = time.perf_counter() - t0
@@ -318,22 +334,30 @@ def run_montecarlo(sc, controller, n: int, perturbation: Perturbation | None = N
         for k, v in cat["info"].items():
             r[k] = float(v[i])
         rows.append(r)
-    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall, resumed[0], timing)
+    return MonteCarloResult(rows, cat.get("path"), summary_stats(rows), wall, resumed[0], timing, tuple(compiled))
 
 
 _DIST_CALLS = [0]
 
 
-def _distributed_chunks(chunk_out, n: int, M: int, bar) -> list:
-    """Chunks of ``M`` flights dealt round-robin over the processes of a ``jax.distributed`` job.
+def _distributed_chunks(chunk_out, compile_chunks, n: int, M: int, bar) -> list:
+    """Chunks of ``M`` flights shared out over the processes of a ``jax.distributed`` job.
 
-    Each process flies its chunks on its local devices (``chunk_out(c, start, stop, mesh)``:
-    the same compiled shape as a 1-process run with chunk ``M``, read back from the
-    run's store when there) and publishes each chunk's outputs as it finishes;
-    then every process collects the others' (the coordination service's key-value
-    store, :func:`mpnc_jax.distributed.fetch`: a lost process fails the call by name).
-    Returns the chunks' outputs in flight order and the seconds each took to fly (None
-    for one read back from the store).
+    Each process claims the next unflown chunk whenever it is free
+    (:func:`mpnc_jax.distributed.claim`), so a process that is still compiling (on CPU
+    every process but 0 compiles afresh: JAX writes persistent-cache entries from
+    process 0 only) takes fewer chunks. It flies them on its local devices
+    (``chunk_out(c, start, stop, mesh)``: the same compiled shape as a 1-process run
+    with chunk ``M``, read back from the run's store when there) and publishes each
+    chunk's outputs as it finishes; then every process collects the others' (the
+    coordination service's key-value store; a lost process fails the job by name, see
+    :func:`mpnc_jax.distributed.initialize`). A process compiles the chunk program
+    (``compile_chunks(mesh)``, unless None: every chunk is in the store) before it
+    claims any chunk, so that no chunk waits on a compile while another process is free. Chunk ``c`` always holds flights
+    ``c*M .. (c+1)*M - 1``, whoever flies it, so the rows equal a 1-process run's.
+    Returns the chunks' outputs in flight order, the seconds each took to fly (None for
+    one read back from the store), the process that flew each, and every process's
+    compile seconds.
     """
     from mpnc_jax import distributed
     from mpnc_jax.sharding import batch_mesh
@@ -345,15 +369,20 @@ def _distributed_chunks(chunk_out, n: int, M: int, bar) -> list:
     starts = list(range(0, n, M))
     outs: list = [None] * len(starts)
     secs: list = [None] * len(starts)
-    for c in range(me, len(starts), P):
+    owner: list = [None] * len(starts)
+    distributed.publish(f"{tag}/compiled/{me}", compile_chunks(mesh) if compile_chunks is not None else 0.0)
+    while (c := distributed.claim(f"{tag}/next")) < len(starts):
         outs[c], secs[c] = chunk_out(c, starts[c], min(starts[c] + M, n), mesh)
-        distributed.publish(f"{tag}/{c}", (outs[c], secs[c]))
+        owner[c] = me
+        distributed.publish(f"{tag}/{c}", (me, outs[c], secs[c]))
         bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
     for c in range(len(starts)):
         if outs[c] is None:
-            outs[c], secs[c] = distributed.fetch(f"{tag}/{c}", c % P)
+            owner[c], outs[c], secs[c] = distributed.fetch(f"{tag}/{c}", None)
             bar.update(1, crashed=int(np.sum(outs[c]["crash_code"] != 0)))
-    return outs, secs
+    # a process still compiling when every chunk is flown is not waited for (seconds None)
+    compiled = [{"process": q, "seconds": distributed.try_fetch(f"{tag}/compiled/{q}")} for q in range(P)]
+    return outs, secs, owner, compiled
 
 
 def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoints=None) -> list[str]:
@@ -378,7 +407,8 @@ def write_outputs(out_dir: str, results: dict, meta: dict | None = None, waypoin
     with open(p + ".tmp", "w") as fh:   # atomic: a kill mid-write keeps the previous file
         json.dump({"meta": meta or {}, "summary": {w: r.summary for w, r in results.items()},
                    "wall_seconds": {w: r.wall_seconds for w, r in results.items()},
-                   "chunk_seconds": {w: list(r.chunk_seconds) for w, r in results.items()}, "rows": rows}, fh,
+                   "chunk_seconds": {w: list(r.chunk_seconds) for w, r in results.items()},
+                   "compile_seconds": {w: list(r.compile_seconds) for w, r in results.items()}, "rows": rows}, fh,
                   indent=2)
     os.replace(p + ".tmp", p)
     files.append(p)

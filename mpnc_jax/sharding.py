@@ -46,7 +46,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from mpnc_jax.compile import jit
+from mpnc_jax.compile import aot, jit
 
 AXIS = "batch"
 
@@ -110,13 +110,33 @@ def batch_map(fn: Callable, shared: Any, items: Any, mesh: Mesh | None = None, *
     mesh's ``"batch"`` axis. ``pad_to`` (>= B) pads further (fixed chunk shapes ->
     one compile); the result is trimmed back to ``B`` rows.
     """
+    exe, _, shared, placed, B = _ahead(fn, shared, items, mesh, pad_to)
+    out = exe(shared, placed)
+    return jax.tree.map(lambda a: a[:B], _gather(out))
+
+
+def batch_compile(fn: Callable, shared: Any, items: Any, mesh: Mesh | None = None, *,
+                  pad_to: int | None = None) -> float:
+    """Compile :func:`batch_map`'s program for these arguments' shapes ahead; nothing runs.
+
+    Returns the compile seconds (0 when already compiled in this process); the next
+    ``batch_map`` with such shapes runs that executable. In a multi-process job this is
+    what a process does before it takes work (JAX's persistent cache is written by
+    process 0 only, so the others compile in every job).
+    """
+    return _ahead(fn, shared, items, mesh, pad_to)[1]
+
+
+def _ahead(fn, shared, items, mesh, pad_to):
+    """(executable, compile seconds, placed shared, placed padded items, B) of a batch_map call."""
     mesh = batch_mesh() if mesh is None else mesh
     B = int(jax.tree.leaves(items)[0].shape[0])
     n_to = padded_size(max(B, pad_to or 0), mesh)
     prog, rep, bat = _compiled(fn, mesh)
     shared = jax.device_put(shared, rep)
-    out = prog(shared, _place(pad_batch(items, n_to), bat))
-    return jax.tree.map(lambda a: a[:B], _gather(out))
+    placed = _place(pad_batch(items, n_to), bat)
+    exe, seconds = aot(prog, shared, placed)
+    return exe, seconds, shared, placed, B
 
 
 def compiled_memory(fn: Callable, shared: Any, items: Any, mesh: Mesh | None = None) -> dict | None:

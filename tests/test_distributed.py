@@ -135,6 +135,13 @@ def test_montecarlo_on_two_processes_equals_one(tmp_path):
         assert a["cost"] == b["cost"] and a["crash_code"] == b["crash_code"]
         assert a["pert_mass"] == b["pert_mass"]
     assert len({r["cost"] for r in got["rows"]}) == N   # the flights differ: the split is not trivial
+    # every chunk was flown exactly once, by one of the two processes, each of which compiled
+    # its chunk program first (a process still compiling at the end is reported as None)
+    chunks = got["chunk_seconds"]["moderate"]
+    assert sorted(t["chunk"] for t in chunks) == list(range(-(-N // CHUNK)))
+    assert {t["process"] for t in chunks} <= {0, 1} and all(t["seconds"] > 0 for t in chunks)
+    comp = got["compile_seconds"]["moderate"]
+    assert [c["process"] for c in comp] == [0, 1] and comp[0]["seconds"] > 0
 
 
 GRID = ["-m", "benchmarks", "grid", "--quick", "--system", "cartpole", "--phi", "on,off", "--hidden", "16,8"]

@@ -91,6 +91,9 @@ def _chunk0(sc):
         def __init__(self):
             self.kept = {}
 
+        def has(self, c):
+            return False
+
         def get(self, c):
             return None
 
