@@ -213,3 +213,16 @@ def test_montecarlo_quick_on_another_system(other_system):
                                            "--controllers", "sdre", "--scaling-batch", "0"])
     (row,) = rep["rows"]
     assert row["batch"] == 2 and row["flights_per_s"] > 0 and row["crash_rate"] == 0.0
+
+
+def test_distributed_summary_of_chunk_and_compile_seconds():
+    from benchmarks.distributed import _steady
+
+    chunks = [{"chunk": 0, "process": 0, "seconds": 1.0}, {"chunk": 1, "process": 0, "seconds": 1.0},
+              {"chunk": 2, "process": 1, "seconds": 2.0}]
+    got = _steady(chunks, [{"process": 0, "seconds": 2.5}, {"process": 1, "seconds": None}], chunk=4)
+    # process 0: 8 flights in 2 s, process 1: 4 in 2 s -> 6 flights/s while flying
+    assert got == {"compile_s": "2.50/-", "chunks_flown": "2/1", "chunk_s": "1.00/2.00", "steady_flights_per_s": 6.0}
+    # a process that flew nothing is shown, and adds nothing to the rate
+    got = _steady(chunks[:2], [{"process": 0, "seconds": 2.5}, {"process": 1, "seconds": None}], chunk=4)
+    assert got["chunks_flown"] == "2/0" and got["chunk_s"] == "1.00/-" and got["steady_flights_per_s"] == 4.0
