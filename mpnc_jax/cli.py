@@ -260,8 +260,9 @@ def _prepare(name, sc, mpnc_opts):
     return flight_spec(sc, ctrl), jax.random.PRNGKey(int(mpnc_opts.get("seed", 0))), not ctrl.plans
 
 
-def _compile_all(prepared: dict, s0) -> dict:
-    """Start compiling every prepared flight; ``{name: future of compile seconds}``.
+def _compile_all(prepared: dict, s0):
+    """Start compiling every prepared flight; ``({name: future of compile seconds}, event)``,
+    the event set once every flight's programs are traced and lowered.
 
     Tracing and lowering hold the GIL, XLA's compiles do not: the flights whose
     controllers plan (the expensive programs, e.g. MPNC's training) are traced first,
@@ -289,7 +290,7 @@ def _compile_all(prepared: dict, s0) -> dict:
         futures[n] = pool.submit(job)
         gate = lowered
     pool.shutdown(wait=False)
-    return futures
+    return futures, gate
 
 
 def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepared=None, compiling=None,
@@ -492,11 +493,12 @@ def cmd_compare(a, status: Status) -> int:
     opts = _mpnc_options(a)
     prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
     status(f"compiling the programs of {', '.join(a.controllers)} concurrently")
-    compiling = _compile_all(prepared, sc.s0)
-    # one thread draws every plot (matplotlib's import first, ~0.3 s) while the flights fly
+    compiling, all_lowered = _compile_all(prepared, sc.s0)
+    # one thread draws every plot while the flights fly; it imports matplotlib (~0.4 s of
+    # Python) once the tracings, which need the GIL as much, are done
     drawer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpnc plots")
     if out:   # an import error is reported by the first plot that needs the module
-        drawer.submit(importlib.import_module, "mpnc_jax.plots")
+        drawer.submit(lambda: all_lowered.wait() and importlib.import_module("mpnc_jax.plots"))
     rows, results = {}, {}
     waiting = {fut: n for n, fut in compiling.items()}
     for fut in concurrent.futures.as_completed(waiting):   # fly each as soon as it is compiled
