@@ -128,23 +128,33 @@ def _initial_x(model, truth, s0):
     return model.observe(truth.measure(s0))
 
 
+def _lq_cache_path(model, truth, s0, weights: CostWeights, cache_dir) -> str | None:
+    """Where the LQ gain of these inputs is kept, or None when they cannot be keyed (a model
+    class without a source file, a leaf that is no array): then it is designed every time."""
+    import hashlib
+    import inspect
+    import os
+
+    from mpnc_jax.digest import source_digest, tree_digest
+
+    try:
+        mods = sorted({inspect.getsourcefile(type(m)) for m in (model, truth)})
+        if None in mods or not all(os.path.exists(f) for f in mods):
+            return None
+        h = hashlib.sha256(f"{jax.__version__} {type(model).__qualname__} {type(truth).__qualname__}".encode())
+        h.update(source_digest(tuple(mods)))
+        h.update(tree_digest(model, truth, s0, weights.Q, weights.R))
+    except (TypeError, OSError, ValueError):
+        return None
+    return os.path.join(cache_dir, f"lq-{h.hexdigest()[:32]}.npy")
+
+
 def _lq_gain_cached(model, truth, s0, weights: CostWeights, cache_dir, status):
     """:func:`design_lq_gain` at the initial controller state, through ``cache_dir`` when given."""
     import os
 
-    path = None
-    if cache_dir is not None:
-        import hashlib
-        import inspect
-
-        from mpnc_jax.digest import source_digest, tree_digest
-
-        mods = sorted({f for f in (inspect.getsourcefile(type(model)), inspect.getsourcefile(type(truth)))
-                       if f is not None})
-        h = hashlib.sha256(f"{jax.__version__} {type(model).__qualname__} {type(truth).__qualname__}".encode())
-        h.update(source_digest(tuple(mods)))
-        h.update(tree_digest(model, truth, s0, weights.Q, weights.R))
-        path = os.path.join(cache_dir, f"lq-{h.hexdigest()[:32]}.npy")
+    path = _lq_cache_path(model, truth, s0, weights, cache_dir) if cache_dir is not None else None
+    if path is not None:
         try:
             K = np.load(path)
             if K.shape == (model.n_u, model.n_x) and np.all(np.isfinite(K)):

@@ -155,3 +155,13 @@ def test_lq_gain_cache_returns_the_designed_gain_bit_for_bit_and_is_keyed_by_the
     files[0].write_bytes(b"not an array")
     assert np.asarray(build().lq_gain).tobytes() == K.tobytes() and "designing" in lines[-1]
     assert np.load(files[0]).tobytes() == K.tobytes()
+
+
+def test_lq_gain_of_a_plant_without_a_source_file_is_designed_and_not_cached(tmp_path):
+    ns = {}
+    exec("from test_flight import DoubleIntegrator\nclass Anon(DoubleIntegrator):\n    pass\n", ns)
+    plant = ns["Anon"](a=jnp.asarray(0.0))
+    w = CostWeights.bryson([0.5, 1.0], [2.0])
+    sc = build_scenario("anon", plant, SetpointTask(jnp.array([1.0, 0.0])), w, n_steps=10, s0=jnp.zeros(2),
+                        cache_dir=str(tmp_path))
+    assert np.all(np.isfinite(np.asarray(sc.lq_gain))) and not list(tmp_path.glob("lq-*"))
