@@ -85,10 +85,11 @@ def sda_trips(sc, n: int = 16, seed: int = 0) -> float:
 
 def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool = True, alpha: float = 0.7,
                 steps: int | None = None, seed: int = 0, progress: bool | str = True,
-                flops: bool = False, while_trips: float = 1.0) -> dict:
+                flops: bool = False, while_trips: float = 1.0, optimizer=None) -> dict:
     """Fly one MPNC configuration and return its measurements (a flat JSON-able dict).
 
-    ``steps``: fly only the first ``steps`` samples (None: the whole path).
+    ``steps``: fly only the first ``steps`` samples (None: the whole path). ``optimizer``: an
+    :class:`~mpnc_jax.mpnc.optim.Optimizer` (None: the scenario's).
     ``flops``: also count the loop-aware flops of the update (``plan``) and ``advance``
     programs (:func:`benchmarks._common.jaxpr_flops`, Riccati while loops at
     ``while_trips`` iterations) and XLA's own (loops counted once) analysis.
@@ -98,7 +99,7 @@ def mpnc_flight(sc, *, level, hidden, horizon, update, epochs, cost_to_go: bool 
     from mpnc_jax.scenario import flight_spec, make_controller
 
     ctrl = make_controller("mpnc", sc, level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs,
-                           alpha=alpha, cost_to_go=cost_to_go)
+                           alpha=alpha, cost_to_go=cost_to_go, optimizer=optimizer)
     spec = flight_spec(sc, ctrl, None if steps is None else min(int(steps), sc.n_steps))
     dt = float(sc.model.dt)
     key = jax.random.PRNGKey(seed)

@@ -128,12 +128,13 @@ def seed_row(per_seed: dict, dt: float, reasons=None) -> dict:
 
 
 def mpnc_seeds(sc, *, level, hidden, horizon, update, epochs, n_seeds: int, cost_to_go: bool = True,
-               alpha: float = 0.7, steps: int | None = None) -> dict:
-    """The :func:`seed_row` fields of one MPNC configuration of scenario ``sc`` flown over ``n_seeds`` seeds."""
+               alpha: float = 0.7, steps: int | None = None, optimizer=None) -> dict:
+    """The :func:`seed_row` fields of one MPNC configuration of scenario ``sc`` flown over ``n_seeds`` seeds
+    (``optimizer``: an :class:`~mpnc_jax.mpnc.optim.Optimizer`; None: the scenario's)."""
     from mpnc_jax.scenario import flight_spec, make_controller
 
     ctrl = make_controller("mpnc", sc, level=level, hidden=hidden, horizon=horizon, update=update, epochs=epochs,
-                           alpha=alpha, cost_to_go=cost_to_go)
+                           alpha=alpha, cost_to_go=cost_to_go, optimizer=optimizer)
     spec = flight_spec(sc, ctrl, None if steps is None else min(int(steps), sc.n_steps))
     res = fly_seeds(spec, sc.s0, n_seeds)
     return seed_row(res, float(sc.model.dt), getattr(sc.monitor, "reasons", None))

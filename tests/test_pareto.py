@@ -50,3 +50,81 @@ def test_bad_grid_fails_before_any_work():
         pareto.run(quick=True, argv=["--system", "cartpole", "--mpnc", "3:10:5"])
     with pytest.raises(SystemExit, match="update <= horizon"):
         pareto.run(quick=True, argv=["--system", "cartpole", "--mpnc", "3:10:30:25"])
+
+
+# --- MPNC spec grammar with key=value fields (issue 13, item 4) ---------------------------------
+
+
+@pytest.mark.timeout(20)
+def test_spec_fields_parse_and_the_four_field_form_is_unchanged():
+    plain, full = pareto.parse_grid("3:10:5:25, accurate:10:5:50:hidden=100:opt=adam:lr=3e-4:alpha=0.5:ctg=0")
+    assert plain[:4] == ("3", 10, 5, 25) and plain.extras() == {} and plain.label() == "L3 25/5 e10"
+    level, epochs, update, horizon = plain[:4]
+    assert (level, epochs, update, horizon) == ("3", 10, 5, 25)
+    assert full == pareto.MPNCSetting("accurate", 10, 5, 50, hidden=100, opt="adam", lr=3e-4, alpha=0.5, ctg=False)
+    assert full.label() == "Laccurate 50/5 e10 h100 adam lr0.0003 a0.5 ctg0"
+    assert pareto.parse_grid("3:10:5:25:opt=dbd")[0].opt == "delta_bar_delta"
+    assert pareto.parse_grid("3:10:5:25:ctg=on")[0].ctg is True
+
+
+@pytest.mark.timeout(20)
+@pytest.mark.parametrize("spec, match", [
+    ("3:10:5:25:foo=1", "unknown field 'foo'"),
+    ("3:10:5:25:hidden=0", "hidden='0' must be >= 1"),
+    ("3:10:5:25:hidden=2.5", "not an integer"),
+    ("3:10:5:25:opt=nosuch", "neither dbd"),
+    ("3:10:5:25:opt=apply_updates", "neither dbd"),
+    ("3:10:5:25:lr=-1", "must be > 0"),
+    ("3:10:5:25:lr=abc", "not a number"),
+    ("3:10:5:25:alpha=1.5", r"must lie in \[0, 1\]"),
+    ("3:10:5:25:ctg=maybe", "must be 0 or 1"),
+    ("3:10:5:25:lr", "is not key=value"),
+    ("3:10:5:25:lr=1e-3:lr=2e-3", "lr given twice"),
+    ("3:x:5:25", "must be integers"),
+    ("9:10:5:25", "level:epochs:update:horizon"),
+])
+def test_bad_spec_field_is_a_one_line_error(spec, match):
+    with pytest.raises(ValueError, match=match) as err:
+        pareto.parse_grid(spec)
+    assert "\n" not in str(err.value) and spec in str(err.value)
+    with pytest.raises(SystemExit, match=match):
+        pareto.run(quick=True, argv=["--system", "cartpole", "--mpnc", spec])
+
+
+@pytest.mark.timeout(20)
+def test_setting_optimizer_scales_the_scenarios_rates_or_names_an_optax_one():
+    from mpnc_jax.mpnc.optim import Optimizer
+
+    base = Optimizer("delta_bar_delta", {"learning_rate": 2e-6, "kappa": 2e-7, "phi": 0.2, "theta": 0.7,
+                                         "max_rate": 1e-4})
+
+    class Sc:   # the only field setting_optimizer reads when the scenario has a DBD optimizer
+        optimizer = base
+
+    assert pareto.setting_optimizer(Sc, pareto.parse_grid("3:10:5:25")[0]) is None
+    assert pareto.setting_optimizer(Sc, pareto.parse_grid("3:10:5:25:opt=dbd")[0]) == base
+    o = pareto.setting_optimizer(Sc, pareto.parse_grid("3:10:5:25:lr=4e-6")[0])
+    assert o.name == "delta_bar_delta"
+    np.testing.assert_allclose([o.hyperparams[k] for k in ("learning_rate", "kappa", "max_rate")],
+                               [4e-6, 4e-7, 2e-4], rtol=1e-12)
+    assert o.hyperparams["phi"] == 0.2 and o.hyperparams["theta"] == 0.7
+    a = pareto.setting_optimizer(Sc, pareto.parse_grid("3:10:5:25:opt=adam:lr=3e-4")[0])
+    assert a == Optimizer("adam", {"learning_rate": 3e-4})
+    assert pareto.setting_optimizer(Sc, pareto.parse_grid("3:10:5:25:opt=sgd")[0]).hyperparams == {
+        "learning_rate": 1e-3}
+
+
+@pytest.mark.timeout(60)
+def test_quick_rows_with_spec_fields_fly_their_optimizer_and_time_once(tmp_path):
+    spec = "3:2:4:8:hidden=8:opt=adam:lr=1e-3,3:2:4:8:hidden=8:opt=adam:lr=1e-2:alpha=0.5:ctg=1"
+    rep = pareto.run(quick=True, out=str(tmp_path), argv=["--system", "cartpole", "--no-peers", "--mpnc", spec,
+                                                          "--time-once"])
+    rows = {r["label"]: r for r in rep["rows"] if r["controller"] == "mpnc"}
+    a, b = rows["L3 8/4 e2 h8 adam lr0.001"], rows["L3 8/4 e2 h8 adam lr0.01 a0.5 ctg1"]
+    assert a["status"] == b["status"] == "ok" and a["hidden"] == b["hidden"] == 8
+    assert a["optimizer"] == {"name": "adam", "learning_rate": 1e-3} and a["alpha"] == 0.7
+    assert b["optimizer"] == {"name": "adam", "learning_rate": 1e-2} and b["alpha"] == 0.5 and b["ctg"] is True
+    assert "compute_from" not in a and b["compute_from"] == a["label"] and b["compute_s"] == a["compute_s"]
+    assert b["seeds_compile_s"] == 0.0   # lr and alpha are traced values: the seeds' program is reused
+    assert a["costs"] != b["costs"]   # a different rate and blend fly a different flight
+    assert "|opt=adam|lr=0.001" in a["key"] and "opt" not in rows.get("L3 8/4 e2", {"key": ""})["key"]
