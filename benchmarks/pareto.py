@@ -278,15 +278,16 @@ def _mpnc_row(sc, level, epochs, update, horizon, hidden, n_seeds, steps, *, opt
 def _timed_mpnc_row(sc, st: MPNCSetting, hidden, n_seeds, steps, timings) -> dict:
     """:func:`_mpnc_row` of setting ``st``; with ``timings`` (a dict, ``--time-once``) seed 0's chunked
     flight is flown once per program structure (all but ``lr`` and ``alpha``, which are traced
-    values) and reused by the settings that differ only there (their rows say ``compute_from``)."""
+    values) and reused by the settings that differ only there (their rows say ``compute_from``);
+    a seed-0 flight that crashed is not reused (it flew fewer samples)."""
     opt = setting_optimizer(sc, st)
-    structure = (st.level, st.epochs, st.update, st.horizon, hidden, None if opt is None else opt.name,
-                 True if st.ctg is None else st.ctg)
+    name = getattr(opt if opt is not None else sc.optimizer, "name", None)   # None: the generic default
+    structure = (st.level, st.epochs, st.update, st.horizon, hidden, name, True if st.ctg is None else st.ctg)
     timing = None if timings is None else timings.get(structure)
     row = _mpnc_row(sc, st.level, st.epochs, st.update, st.horizon, hidden, n_seeds, steps, optimizer=opt,
                     alpha=st.alpha, cost_to_go=st.ctg, timing=timing)
     one = row.pop("_one")
-    if timings is not None and timing is None:
+    if timings is not None and timing is None and not one.get("crashed"):   # a crash flies a shorter flight
         timings[structure] = {"label": st.label(), "one": one}
     return row
 

@@ -164,6 +164,8 @@ def prepare_out(path: str | None) -> str | None:
 def _check_mpnc_options(a) -> None:
     if a.alpha is not None and not (math.isfinite(a.alpha) and 0.0 <= a.alpha <= 1.0):
         raise UsageError(f"--alpha must lie in [0, 1], got {a.alpha}")
+    if getattr(a, "lr", None) is not None and not (math.isfinite(a.lr) and a.lr > 0):
+        raise UsageError(f"--lr must be > 0, got {a.lr}")
     for k in ("hidden", "horizon", "update", "epochs"):
         if getattr(a, k) is not None and getattr(a, k) < 1:
             raise UsageError(f"--{k} must be >= 1, got {getattr(a, k)}")
@@ -228,7 +230,7 @@ def _scenario(a, status: Status):
 def _mpnc_options(a) -> dict:
     """The MPNC options given on the command line (None: the system's default)."""
     return dict(level=a.level, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
-                alpha=a.alpha, cost_to_go=False if a.no_cost_to_go else None, seed=a.seed)
+                alpha=a.alpha, cost_to_go=False if a.no_cost_to_go else None, seed=a.seed, lr=a.lr)
 
 
 def _write_json(path: str, obj) -> None:
@@ -339,7 +341,8 @@ def _fly_one(name, sc, out_dir, mpnc_opts, status: Status, progress=True, prepar
         cfg = ctrl.cfg
         m["mpnc"] = {"level": next((k for k, v in LEVELS.items() if type(ctrl.strategy) is v), None),
                      "hidden": cfg.hidden, "horizon": cfg.horizon, "update": cfg.update, "epochs": cfg.epochs,
-                     "alpha": float(cfg.alpha), "cost_to_go": bool(cfg.use_cost_to_go), "seed": mpnc_opts.get("seed", 0)}
+                     "alpha": float(cfg.alpha), "cost_to_go": bool(cfg.use_cost_to_go), "seed": mpnc_opts.get("seed", 0),
+                     "learning_rate": getattr(ctrl.optimizer, "hyperparams", {}).get("learning_rate")}
         lat = np.asarray(res.update_seconds)
         m["update_latency_s"] = {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                                  "max": float(lat.max()), "n": int(lat.size)}
@@ -712,6 +715,9 @@ def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--epochs", type=int, default=None, help="training epochs per update" + sys_d.format(d["epochs"]))
     g.add_argument("--alpha", type=float, default=None, help="NN share alpha in [0, 1]" + sys_d.format(d["alpha"]))
     g.add_argument("--no-cost-to-go", action="store_true", help="drop the SDRE cost-to-go e'P(x)e")
+    g.add_argument("--lr", type=float, default=None,
+                   help="initial learning rate of the MPNC optimizer: the system's rates scaled to start at LR "
+                        "(default: the system's; helicopter 2e-6)")
     g.add_argument("--seed", type=int, default=0, help="PRNG seed of the network initialization")
 
 

@@ -154,9 +154,14 @@ def mpnc_defaults() -> dict:
 
 def mpnc_controller(sc: Scenario, *, level=None, hidden: int | None = None, horizon: int | None = None,
                     update: int | None = None, epochs: int | None = None, alpha: float | None = None,
-                    cost_to_go: bool | None = None, seed: int = 0, optimizer=None):
+                    cost_to_go: bool | None = None, seed: int = 0, optimizer=None, lr: float | None = None):
     """MPNC for scenario ``sc``. Each option not given (None) comes from ``sc.mpnc_defaults``
     (the plant's), else from :func:`mpnc_defaults` (the paper's).
+
+    ``optimizer``: an :class:`~mpnc_jax.mpnc.optim.Optimizer` (default: the scenario's, else
+    :func:`default_optimizer`); ``lr``: that optimizer with its rates scaled so that its initial
+    ``learning_rate`` is ``lr`` (:meth:`~mpnc_jax.mpnc.optim.Optimizer.scaled`; ``ValueError`` if
+    ``lr`` is not a positive number or the optimizer has no ``learning_rate``).
 
     The network's initialization seed is the flight's PRNG key (``mpnc fly --seed``);
     ``seed`` is accepted for the CLI's option set and not used otherwise.
@@ -176,6 +181,13 @@ def mpnc_controller(sc: Scenario, *, level=None, hidden: int | None = None, hori
                      epochs=int(opts["epochs"]), alpha=float(opts["alpha"]), use_cost_to_go=bool(opts["cost_to_go"]))
     if optimizer is None:
         optimizer = sc.optimizer if sc.optimizer is not None else default_optimizer(sc.model, sc.weights, cfg.horizon)
+    if lr is not None:
+        base = getattr(optimizer, "hyperparams", {}).get("learning_rate")
+        if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
+            raise ValueError(f"mpnc_controller: lr must be a positive number, got {lr!r}")
+        if base is None or not float(base) > 0:
+            raise ValueError("mpnc_controller: lr needs an Optimizer with a positive learning_rate")
+        optimizer = optimizer.scaled(float(lr) / float(base))
     return MPNCController.create(sc.model, sc.weights, cfg, strategy=strategy_for_level(opts["level"]),
                                  optimizer=optimizer, features=sc.features, z_scale=sc.z_scale,
                                  sdre=sdre_design(sc))

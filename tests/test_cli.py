@@ -94,6 +94,7 @@ def test_a_failing_plot_loses_no_result(tmp_path, capsys, monkeypatch):
 @pytest.mark.parametrize("argv,msg", [
     (["fly", "--controller", "mpnc", "--horizon", "3", "--update", "5"], "--horizon (3) must be >= --update (5)"),
     (["fly", "--controller", "mpnc", "--alpha", "1.5"], "--alpha must lie in [0, 1]"),
+    (["fly", "--controller", "mpnc", "--lr", "0"], "--lr must be > 0"),
     (["fly", "--controller", "sdre", "--speed", "-3"], "--speed must lie in (0, 52.6] ft/s"),
     (["fly", "--controller", "sdre", "--speed", "1e6"], "peaks at 52.6 ft/s"),
     (["fly", "--controller", "sdre", "--speed", "nan"], "--speed must lie in"),

@@ -122,3 +122,22 @@ def test_default_rates_stay_inside_their_bounds_for_a_wide_control_box():
     assert hp["min_rate"] <= hp["learning_rate"] <= hp["max_rate"] and hp["learning_rate"] < 1e-8
     state = opt.build().init({"w": jnp.zeros(3)})
     np.testing.assert_allclose(np.asarray(state[0].rates["w"]), hp["learning_rate"], rtol=1e-12)
+
+
+@pytest.mark.timeout(20)
+def test_mpnc_lr_scales_the_scenarios_rates():
+    from mpnc_jax.mpnc.optim import Optimizer
+
+    sc = _scenario()
+    base = default_optimizer(sc.model, sc.weights, 6)
+    ctrl = make_controller("mpnc", sc, hidden=8, horizon=6, update=3, epochs=2, lr=3.0 * base.hyperparams["learning_rate"])
+    hp = ctrl.optimizer.hyperparams
+    for k in ("learning_rate", "kappa", "min_rate", "max_rate"):
+        assert hp[k] == pytest.approx(3.0 * base.hyperparams[k], rel=1e-12)
+    assert hp["phi"] == base.hyperparams["phi"] and hp["theta"] == base.hyperparams["theta"]
+    adam = make_controller("mpnc", sc, hidden=8, horizon=6, update=3, optimizer=Optimizer("adam", {"learning_rate": 1e-3}),
+                           lr=2e-3).optimizer
+    assert adam == Optimizer("adam", {"learning_rate": 2e-3})
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="lr must be a positive number"):
+            make_controller("mpnc", sc, hidden=8, horizon=6, update=3, lr=bad)
