@@ -116,15 +116,17 @@ def test_setting_optimizer_scales_the_scenarios_rates_or_names_an_optax_one():
 
 @pytest.mark.timeout(60)
 def test_quick_rows_with_spec_fields_fly_their_optimizer_and_time_once(tmp_path):
-    spec = "3:2:4:8:hidden=8:opt=adam:lr=1e-3,3:2:4:8:hidden=8:opt=adam:lr=1e-2:alpha=0.5:ctg=1"
+    # alpha 0.3: the cart-pole's own blend (at pareto's 0.7 these short flights crash, and a crashed
+    # seed-0 flight is not reused for timing)
+    spec = "3:2:2:4:hidden=8:opt=adam:lr=1e-3:alpha=0.3,3:2:2:4:hidden=8:opt=adam:lr=1e-2:alpha=0.2:ctg=1"
     rep = pareto.run(quick=True, out=str(tmp_path), argv=["--system", "cartpole", "--no-peers", "--mpnc", spec,
-                                                          "--time-once"])
+                                                          "--time-once", "--steps", "20"])
     rows = {r["label"]: r for r in rep["rows"] if r["controller"] == "mpnc"}
-    a, b = rows["L3 8/4 e2 h8 adam lr0.001"], rows["L3 8/4 e2 h8 adam lr0.01 a0.5 ctg1"]
-    assert a["status"] == b["status"] == "ok" and a["hidden"] == b["hidden"] == 8
-    assert a["optimizer"] == {"name": "adam", "learning_rate": 1e-3} and a["alpha"] == 0.7
-    assert b["optimizer"] == {"name": "adam", "learning_rate": 1e-2} and b["alpha"] == 0.5 and b["ctg"] is True
+    a, b = rows["L3 4/2 e2 h8 adam lr0.001 a0.3"], rows["L3 4/2 e2 h8 adam lr0.01 a0.2 ctg1"]
+    assert a["status"] == b["status"] == "ok" and a["hidden"] == b["hidden"] == 8 and a["n_crashed"] == 0
+    assert a["optimizer"] == {"name": "adam", "learning_rate": 1e-3} and a["alpha"] == 0.3
+    assert b["optimizer"] == {"name": "adam", "learning_rate": 1e-2} and b["alpha"] == 0.2 and b["ctg"] is True
     assert "compute_from" not in a and b["compute_from"] == a["label"] and b["compute_s"] == a["compute_s"]
     assert b["seeds_compile_s"] == 0.0   # lr and alpha are traced values: the seeds' program is reused
     assert a["costs"] != b["costs"]   # a different rate and blend fly a different flight
-    assert "|opt=adam|lr=0.001" in a["key"] and "opt" not in rows.get("L3 8/4 e2", {"key": ""})["key"]
+    assert "|opt=adam|lr=0.001|alpha=0.3" in a["key"] and "hidden=8|seeds=2" in a["key"]
