@@ -228,9 +228,13 @@ def _scenario(a, status: Status):
 
 
 def _mpnc_options(a) -> dict:
-    """The MPNC options given on the command line (None: the system's default)."""
-    return dict(level=a.level, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
-                alpha=a.alpha, cost_to_go=False if a.no_cost_to_go else None, seed=a.seed, lr=a.lr)
+    """The MPNC options given on the command line (None: the system's default). ``lr`` only when
+    given, so that the Monte-Carlo resume keys of runs without it stay as they were."""
+    opts = dict(level=a.level, hidden=a.hidden, horizon=a.horizon, update=a.update, epochs=a.epochs,
+                alpha=a.alpha, cost_to_go=False if a.no_cost_to_go else None, seed=a.seed)
+    if a.lr is not None:
+        opts["lr"] = a.lr
+    return opts
 
 
 def _write_json(path: str, obj) -> None:
