@@ -165,3 +165,22 @@ def test_lq_gain_of_a_plant_without_a_source_file_is_designed_and_not_cached(tmp
     sc = build_scenario("anon", plant, SetpointTask(jnp.array([1.0, 0.0])), w, n_steps=10, s0=jnp.zeros(2),
                         cache_dir=str(tmp_path))
     assert np.all(np.isfinite(np.asarray(sc.lq_gain))) and not list(tmp_path.glob("lq-*"))
+
+
+@pytest.mark.timeout(20)
+def test_mpnc_lr_scales_the_scenarios_rates():
+    from mpnc_jax.mpnc.optim import Optimizer
+
+    sc = _scenario()
+    base = default_optimizer(sc.model, sc.weights, 6)
+    ctrl = make_controller("mpnc", sc, hidden=8, horizon=6, update=3, epochs=2, lr=3.0 * base.hyperparams["learning_rate"])
+    hp = ctrl.optimizer.hyperparams
+    for k in ("learning_rate", "kappa", "min_rate", "max_rate"):
+        assert hp[k] == pytest.approx(3.0 * base.hyperparams[k], rel=1e-12)
+    assert hp["phi"] == base.hyperparams["phi"] and hp["theta"] == base.hyperparams["theta"]
+    adam = make_controller("mpnc", sc, hidden=8, horizon=6, update=3, optimizer=Optimizer("adam", {"learning_rate": 1e-3}),
+                           lr=2e-3).optimizer
+    assert adam == Optimizer("adam", {"learning_rate": 2e-3})
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="lr must be a positive number"):
+            make_controller("mpnc", sc, hidden=8, horizon=6, update=3, lr=bad)
