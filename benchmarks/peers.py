@@ -3,26 +3,38 @@
 Rows on a registered system's scenario (``--system NAME``; default the helicopter on
 the 20 ft/s test path; ``--quick``: the first ``QUICK_STEPS`` samples, tiny epochs):
 
+Turbulence mode (``--wind LEVEL [--flights F] [--mc-seed S] [--uncertainty U]``, issue 13
+item 4): :func:`run_turbulence` flies the peers on the F Monte-Carlo flights of
+``mpnc montecarlo --wind LEVEL --n F --seed S --uncertainty U`` (the same truth plant and
+initial state per flight: :func:`perturbed_flight`), one row per flight and a summary per
+controller (mean, sd, paired difference against SDRE). ``--pareto-rows``: only the NMPC
+rows of ``python -m benchmarks pareto`` (:func:`pareto_items`, horizon x re-solve
+interval), into ``DIR/pareto.jsonl`` for pareto to resume.
+
 * ``sdre mpnc_jax``: :class:`mpnc_jax.control.feedback.SDREController` flown with
   :func:`mpnc_jax.flight.fly` (one compiled ``lax.scan``);
 * ``sdre python-control``: :func:`python_control_sdre_flight`, the loop a user would
   write today (``control.dlqr`` every sample on ``Phi, Gamma`` from
   ``jax.jit(model.sdc)``, around ``jax.jit(truth.step)``); ``ratio`` = its wall time /
   mpnc_jax's; its trajectory is checked against the mpnc_jax flight;
-* ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go)
-  with the chunked driver (per-update latency);
+* ``mpnc level 3``: the paper's MPNC (200 neurons, 25/5, 10 epochs, alpha 0.7, cost-to-go):
+  ``--seeds`` network seeds (default 8, quick 2) as one vmapped program
+  (:func:`benchmarks.seeds.fly_seeds`; ``cost`` = their mean, with sd / min / max and the
+  crash count), seed 0 again with the chunked driver (compute, per-update latency);
 * ``nmpc``, ``nmpc-offset-free``, ``nmpc-truth-lin`` (:data:`NMPC_VARIANTS`):
   :class:`mpnc_jax.systems.helicopter.nmpc_casadi.CasadiNMPC` (IPOPT, multiple
   shooting on the 12-state rigid body with the rotor force frozen at the hover-trim
-  force, so the trim is an equilibrium; horizon 25, solved every sample, primal and
-  dual warm start, terminal weight the SDRE ``P`` at the plan's predicted end state):
+  force, so the trim is an equilibrium; horizon ``--horizon`` (25), solved every sample or
+  every ``--resolve`` samples (one row per interval; in between the plan plus the solve's LQ
+  feedback, or ``--between open-loop``), primal and dual warm start shifted by the samples
+  elapsed, terminal weight the SDRE ``P`` at the plan's predicted end state):
   nominal; with an integrating acceleration-bias estimate (offset-free); and with an
   affine correction from the truth plant's quasi-steady linearization at the measured
   full truth state every solve (given truth information, as MPNC is). Flown closed loop
   on the truth plant from a Python loop (helicopter only: another system gets rows
   ``skipped: helicopter only``). ``nmpc-level`` (only when named in ``--only``) is the
   former, inconsistent model (issue 13);
-* ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control);
+* ``pure network``: MPNC with ``alpha = 1`` (no SDRE term in the control; over seeds as MPNC);
 * ``shooting``: :class:`mpnc_jax.baselines.shooting.ShootingMPC` (control sequence
   optimized directly, level-1 SDC gradient, same horizon / update / epochs and
   optimizer family; rates :data:`SHOOTING_DBD`, measured on the helicopter).
@@ -45,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import statistics
 import time
 from typing import Any, Callable
@@ -89,6 +102,10 @@ class _LoopFns:
     mpnc_jax's controllers and flights use), ``measure(s, k) -> (x, e)`` (the
     controller's observation of the truth state ``s``: ``model.observe(truth.measure(s))``
     and the task's tracking error), ``score(s_next, k, e, u) -> (stage cost, crash code)``.
+
+    :meth:`bind` gives the same pieces for another truth plant of the scenario (a
+    Monte-Carlo flight's perturbed plant): there the truth plant is an *argument* of
+    the jitted functions, so every flight of a batch shares one compiled program.
     """
 
     _cache: dict = {}
@@ -112,6 +129,24 @@ class _LoopFns:
         self.measure = jax.jit(measure)
         self.score = jax.jit(score)
 
+        def measure_t(tr, s, k):
+            x = model.observe(tr.measure(s))
+            return x, task.tracking_error(x, k)
+
+        def score_t(tr, s_next, k, e, u):
+            x_next = model.observe(tr.measure(s_next))
+            e_next = task.tracking_error(x_next, k + 1)
+            return stage_cost(model, w, e, u), mon.check(s_next, x_next, e_next)
+
+        self._step_t = jax.jit(lambda tr, s, u: tr.step(s, u))
+        self._measure_t = jax.jit(measure_t)
+        self._score_t = jax.jit(score_t)
+        self._truth_measure_t = jax.jit(lambda tr, s: tr.measure(s))
+
+    def bind(self, truth):
+        """The loop pieces (``sdc``, ``step``, ``measure``, ``score``, ``truth_measure``) for truth plant ``truth``."""
+        return _BoundLoopFns(self, truth)
+
     @classmethod
     def get(cls, sc):
         key = id(sc)
@@ -120,8 +155,24 @@ class _LoopFns:
         return cls._cache[key][1]
 
 
-def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable | None = None) -> dict:
+class _BoundLoopFns:
+    """:class:`_LoopFns`' pieces with the truth plant given (see :meth:`_LoopFns.bind`)."""
+
+    def __init__(self, fns: _LoopFns, truth):
+        self.sdc = fns.sdc
+        self.step = lambda s, u: fns._step_t(truth, s, u)
+        self.measure = lambda s, k: fns._measure_t(truth, s, k)
+        self.score = lambda s_next, k, e, u: fns._score_t(truth, s_next, k, e, u)
+        self.truth_measure = lambda s: fns._truth_measure_t(truth, s)
+
+
+def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable | None = None,
+                       truth=None, s0=None) -> dict:
     """Fly ``policy`` on the truth plant from a Python loop; score like :func:`mpnc_jax.flight.fly`.
+
+    ``truth``, ``s0`` (optional, together): fly this truth plant from this initial truth
+    state instead of the scenario's (a Monte-Carlo flight: :func:`perturbed_flight`); the
+    controller's model, task, weights and monitor stay the scenario's.
 
     ``policy(s, x, e, k) -> (u (n_u,) numpy, info dict)``; ``x, e`` numpy. Per sample:
     ``x, e = measure(s, k)``, ``u = policy(...)``, stage cost of ``(e, u)``,
@@ -130,14 +181,17 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
     ``warmup()`` (optional) runs before timing (compiles).
 
     Returns cost, crash fields, wall seconds, per-sample seconds (median, p95), policy
-    seconds per call (median, p95), the trajectory ``x (n, n_x)``, errors ``e (n, n_x)``, ``u (n, n_u)`` and the
+    seconds per call (median, p95, total, ``policy_seconds_each`` per sample) and the policy's
+    process-CPU total (``policy_cpu_total_seconds``), the trajectory ``x (n, n_x)``, errors ``e (n, n_x)``, ``u (n, n_u)`` and the
     policy infos. Crash reasons are the scenario monitor's (``monitor.reasons``).
     """
     from mpnc_jax.systems.envelope import CRASH_REASONS
 
     reasons = getattr(sc.monitor, "reasons", CRASH_REASONS)
-    f = _LoopFns.get(sc)
-    s = sc.s0
+    if (truth is None) != (s0 is None):
+        raise ValueError("python_loop_flight: give truth and s0 together, or neither")
+    f = _LoopFns.get(sc) if truth is None else _LoopFns.get(sc).bind(truth)
+    s = sc.s0 if s0 is None else jnp.asarray(s0)
     n_u = sc.model.n_u
     # compile the jitted pieces outside the timed loop
     x, e = f.measure(s, 0)
@@ -146,15 +200,16 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
     if warmup is not None:
         warmup()
     cost, code, crash_step = 0.0, 0, -1
-    xs, es, us, infos, per_sample, per_policy = [], [], [], [], [], []
+    xs, es, us, infos, per_sample, per_policy, per_policy_cpu = [], [], [], [], [], [], []
     t_start = time.perf_counter()
     for k in range(n_steps):
         t0 = time.perf_counter()
         x, e = f.measure(s, k)
         xn, en = np.asarray(x), np.asarray(e)
-        tp = time.perf_counter()
+        tp, tc = time.perf_counter(), time.process_time()
         u, info = policy(s, xn, en, k)
         per_policy.append(time.perf_counter() - tp)
+        per_policy_cpu.append(time.process_time() - tc)
         uj = jnp.asarray(u)
         s_next = f.step(s, uj)
         c, cd = f.score(s_next, k, e, uj)
@@ -184,6 +239,8 @@ def python_loop_flight(sc, policy: Callable, n_steps: int, *, warmup: Callable |
         "policy_seconds": statistics.median(per_policy),
         "policy_p95_seconds": float(np.percentile(per_policy, 95)),
         "policy_total_seconds": float(np.sum(per_policy)),
+        "policy_seconds_each": np.asarray(per_policy),
+        "policy_cpu_total_seconds": float(np.sum(per_policy_cpu)),
         "x": np.stack(xs),
         "e": np.stack(es),
         "u": np.stack(us),
@@ -344,19 +401,37 @@ def _hover_offsets(e: np.ndarray, task, dt: float) -> dict:
     return {"final_offset_ft": float(pe[-1]), "hold_offset_mean_ft": float(pe[-m:].mean())}
 
 
+#: How the NMPC flight controls between re-solves (``resolve > 1``): ``"lq"`` the plan plus the
+#: time-varying LQ feedback of the solve (:meth:`CasadiNMPC.plan_feedback`, the default: what an
+#: NMPC user who solves less often than every sample would fly), ``"open-loop"`` the plan alone.
+BETWEEN = ("lq", "open-loop")
+
+
 def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max_iter: int = 30,
                        max_cpu_time: float | None = None, substeps: int = 1, model: str = "trim",
                        offset_free: bool = False, truth_lin: bool = False, gain: float = OFFSET_FREE_GAIN,
-                       warm_start_dual: bool = True, ipopt_options: dict | None = None) -> dict:
+                       warm_start_dual: bool = True, ipopt_options: dict | None = None, resolve: int = 1,
+                       between: str = "lq", truth=None, s0=None) -> dict:
     """CasADi/IPOPT NMPC (:class:`CasadiNMPC`) flown closed loop on the truth plant.
 
     ``max_cpu_time`` defaults to the sample time (0.097 s: the real-time budget of a
-    per-sample update; IPOPT measures CPU time of the process). Solved every sample
-    from the measured controller state with the target rows of samples
-    ``k .. k + horizon`` and terminal weight ``P`` = the SDRE Riccati solution (the
-    scenario's SDRE design object, jitted) at the state the previous plan predicts at the
-    horizon's end (:meth:`CasadiNMPC.terminal_state_guess`; first solve: the measured state
-    with the heading of the target at ``k + horizon``).
+    per-sample update; IPOPT measures CPU time of the process). Solved every ``resolve``
+    samples (default 1: every sample; ``1 <= resolve <= horizon``) from the measured
+    controller state with the target rows of samples ``k .. k + horizon`` and terminal
+    weight ``P`` = the SDRE Riccati solution (the scenario's SDRE design object, jitted) at
+    the state the previous plan predicts at the horizon's end
+    (:meth:`CasadiNMPC.terminal_state_guess`; first solve: the measured state with the
+    heading of the target at ``k + horizon``). The primal and dual warm starts are shifted
+    by the samples elapsed since the previous solve.
+
+    Between re-solves (sample ``k_s + j`` after a solve at ``k_s``, ``0 < j < resolve``),
+    ``between``: ``"lq"`` (default) applies ``U_j - K_j (x_k - X_j)`` clipped to the box,
+    the plan's control plus the solve's time-varying LQ feedback on the deviation from the
+    plan's predicted state (:meth:`CasadiNMPC.plan_feedback`: the Riccati recursion of the
+    NLP's Gauss-Newton approximation along the plan, computed once per solve, its time
+    counted in the solve sample's policy time; yaw deviation wrapped to +-pi); ``"open-loop"``
+    applies ``U_j``. The offset-free estimator (below) updates every sample either way; the
+    plan keeps the bias it was solved with.
 
     Variants: ``model`` (``"trim"`` consistent, ``"level"`` the former model);
     ``offset_free``: an acceleration bias ``d (12,)`` (non-zero on :data:`BIAS_ROWS`) is
@@ -364,15 +439,21 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     (``x_pred_k`` = the corrected model's prediction from ``x_{k-1}, u_{k-1}``), and passed as
     the constant ``c`` of the correction over the horizon; ``truth_lin``: every solve gets the
     affine correction that makes the model's value and Jacobians at ``(x_k, u_{k-1})`` equal the
-    truth plant's quasi-steady ones (:func:`truth_quasi_steady` at the full truth state; the
-    controller is given truth information). Both may be combined (the bias then corrects the
-    truth-linearized model).
+    truth plant's quasi-steady ones (:func:`truth_quasi_steady` at the full truth state,
+    ``truth.measure(s)``, with the scenario's nominal truth parameters; the controller is given
+    truth information). Both may be combined (the bias then corrects the truth-linearized model).
 
-    Returns the :func:`python_loop_flight` fields plus IPOPT statistics: ``solve_seconds`` /
-    ``solve_p95_seconds`` (IPOPT call alone), ``iterations_median``, ``failures``
-    (solves not reporting success), ``statuses`` (count per IPOPT return status),
-    ``ipopt_options`` and ``build_seconds``. Raises ImportError when casadi is not installed
-    and ValueError for a scenario the NMPC cannot model
+    ``truth``, ``s0`` (optional, together): fly that truth plant from that initial state (a
+    Monte-Carlo flight's, :func:`perturbed_flight`) instead of the scenario's.
+
+    Returns the :func:`python_loop_flight` fields plus IPOPT statistics over the solves:
+    ``solves``, ``solve_seconds`` / ``solve_p95_seconds`` (IPOPT call alone),
+    ``update_seconds`` / ``update_p95_seconds`` (policy time of the solve samples: solve +
+    targets + P + feedback gains), ``between_seconds`` (median policy time of the other
+    samples; None when every sample solves), ``iterations_median``, ``failures`` (solves not
+    reporting success), ``statuses`` (count per IPOPT return status), ``ipopt_options`` and
+    ``build_seconds``. Raises ImportError when casadi is not installed and ValueError for a
+    scenario the NMPC cannot model
     (:func:`mpnc_jax.systems.helicopter.nmpc_casadi.check_scenario`: the helicopter only).
     """
     from mpnc_jax.scenario import sdre_design
@@ -382,6 +463,11 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     check_scenario(sc)
     if not (np.isfinite(gain) and 0.0 < gain <= 1.0):
         raise ValueError(f"casadi_nmpc_flight: gain must be in (0, 1], got {gain!r}")
+    if not (isinstance(resolve, (int, np.integer)) and 1 <= resolve <= int(horizon)):
+        raise ValueError(f"casadi_nmpc_flight: resolve must be an integer in 1 .. horizon = {horizon}, got {resolve!r}")
+    if between not in BETWEEN:
+        raise ValueError(f"casadi_nmpc_flight: between must be one of {BETWEEN}, got {between!r}")
+    resolve = int(resolve)
     n = sc.n_steps if n_steps is None else int(n_steps)
     max_cpu_time = float(sc.model.dt) if max_cpu_time is None else float(max_cpu_time)
     t0 = time.perf_counter()
@@ -393,31 +479,54 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
     targets = jax.jit(lambda k: target_rows(sc.task, k, N))
     design = sdre_design(sc)
     P_of = jax.jit(lambda x: design.gain(sc.model.sdc, x).P)
-    tq = truth_quasi_steady(sc.truth.params) if truth_lin else None
+    tq = truth_quasi_steady(sc.model.params if truth is not None else sc.truth.params) if truth_lin else None
+    meas = (lambda s: s) if truth is None else _LoopFns.get(sc).bind(truth).truth_measure
     u_trim = np.asarray(sc.model.u_trim, dtype=float)
-    mem = {"x": None, "u": np.zeros(nu), "corr": None, "d": np.zeros(nx)}
+    mem = {"x": None, "u": np.zeros(nu), "corr": None, "d": np.zeros(nx), "k_solve": None, "plan": None,
+           "tl": None}
 
     def policy(s, x, e, k):
+        u_prev = mem["u"]
+        if offset_free and mem["x"] is not None:
+            x_pred = nmpc.predict(mem["x"], u_prev, mem["corr"])
+            mem["d"][BIAS_ROWS] += gain * (x - x_pred)[BIAS_ROWS] / dt
+        solve_now = mem["k_solve"] is None or k - mem["k_solve"] >= resolve
+        if not solve_now:
+            j = k - mem["k_solve"]
+            X, U, K = mem["plan"]
+            u = U[j]
+            if K is not None:
+                dx = x - X[j]
+                dx[IPSI] = (dx[IPSI] + math.pi) % (2.0 * math.pi) - math.pi
+                u = u - K[j] @ dx
+            u = nmpc.clip(u)
+            if offset_free or truth_lin:
+                c_tl, Dx, Du, xl, ul = mem["tl"]
+                mem["corr"] = (c_tl + (mem["d"] if offset_free else 0.0), Dx, Du, xl, ul)
+            mem.update(x=x, u=u)
+            return u, {"solved": False, "bias": mem["d"].copy() if offset_free else None}
         T = np.asarray(targets(k))
         xN = nmpc.terminal_state_guess()
         if xN is None:
             xN = x.copy()
             xN[IPSI] = T[-1, 6]
         P = np.asarray(P_of(jnp.asarray(xN)))
-        u_prev = mem["u"]
         c, Dx, Du = np.zeros(nx), np.zeros((nx, nx)), np.zeros((nx, nu))
         if truth_lin:
-            f_t, A_t, B_t = (np.asarray(a) for a in tq(s, jnp.asarray(u_trim + u_prev)))
+            f_t, A_t, B_t = (np.asarray(a) for a in tq(meas(s), jnp.asarray(u_trim + u_prev)))
             f_m, A_m, B_m = nmpc.jacobians(x, u_prev)
             c, Dx, Du = f_t - f_m, A_t - A_m, B_t - B_m
+        mem["tl"] = (c, Dx, Du, x, u_prev)
         if offset_free:
-            if mem["x"] is not None:
-                x_pred = nmpc.predict(mem["x"], u_prev, mem["corr"])
-                mem["d"][BIAS_ROWS] += gain * (x - x_pred)[BIAS_ROWS] / dt
             c = c + mem["d"]
         corr = (c, Dx, Du, x, u_prev) if (truth_lin or offset_free) else None
-        u, info = nmpc.solve(x, T, P, corr)
-        mem.update(x=x, u=u, corr=corr)
+        elapsed = 1 if mem["k_solve"] is None else k - mem["k_solve"]
+        u, info = nmpc.solve(x, T, P, corr, elapsed=elapsed)
+        if resolve > 1:
+            K = nmpc.plan_feedback(info["X"], info["U"], resolve) if between == "lq" else None
+            mem["plan"] = (info["X"], info["U"], K)
+        mem.update(x=x, u=u, corr=corr, k_solve=k)
+        info["solved"] = True
         info["bias"] = mem["d"].copy() if offset_free else None
         return u, info
 
@@ -427,26 +536,226 @@ def casadi_nmpc_flight(sc, n_steps: int | None = None, *, horizon: int = 25, max
         jax.block_until_ready(targets(0))
         jax.block_until_ready(P_of(jnp.asarray(x0)))
         if tq is not None:
-            jax.block_until_ready(tq(sc.s0, jnp.asarray(u_trim)))
+            jax.block_until_ready(tq(meas(sc.s0 if s0 is None else jnp.asarray(s0)), jnp.asarray(u_trim)))
 
-    out = python_loop_flight(sc, policy, n, warmup=warmup)
+    out = python_loop_flight(sc, policy, n, warmup=warmup, truth=truth, s0=s0)
     infos = out.pop("infos")
-    secs = [i["seconds"] for i in infos]
+    each = out.pop("policy_seconds_each")
+    solved = np.array([bool(i["solved"]) for i in infos])
+    sinfos = [i for i in infos if i["solved"]]
+    secs = [i["seconds"] for i in sinfos]
     statuses: dict[str, int] = {}
-    for i in infos:
+    for i in sinfos:
         statuses[i["status"]] = statuses.get(i["status"], 0) + 1
-    cpus = [i["cpu_seconds"] for i in infos]
+    cpus = [i["cpu_seconds"] for i in sinfos]
     out.update(solve_cpu_seconds=statistics.median(cpus), solve_cpu_p95_seconds=float(np.percentile(cpus, 95)))
     out.update(build_seconds=build_s, solve_seconds=statistics.median(secs),
                solve_p95_seconds=float(np.percentile(secs, 95)), solve_total_seconds=float(np.sum(secs)),
-               iterations_median=float(np.median([i["iterations"] for i in infos])),
-               iterations_p95=float(np.percentile([i["iterations"] for i in infos], 95)),
-               failures=int(sum(not i["success"] for i in infos)), statuses=statuses,
-               ipopt_options=dict(nmpc.ipopt_options))
+               iterations_median=float(np.median([i["iterations"] for i in sinfos])),
+               iterations_p95=float(np.percentile([i["iterations"] for i in sinfos], 95)),
+               failures=int(sum(not i["success"] for i in sinfos)), statuses=statuses,
+               ipopt_options=dict(nmpc.ipopt_options), solves=int(solved.sum()), resolve=resolve,
+               between=between if resolve > 1 else None,
+               update_seconds=float(np.median(each[solved])), update_p95_seconds=float(np.percentile(each[solved], 95)),
+               between_seconds=float(np.median(each[~solved])) if (~solved).any() else None)
     if offset_free:
         out["bias_final"] = infos[-1]["bias"]
     out.update(_hover_offsets(out["e"], sc.task, dt))
     return out
+
+
+# --------------------------------------------------------------------------- light turbulence (issue 13, item 4)
+
+#: Controllers of the turbulence mode (``--wind LEVEL``): default rows, and those only run when named in ``--only``.
+MC_DEFAULT = ("sdre", "ilqr", "nmpc-offset-free")
+MC_OPTIONAL = ("nmpc", "nmpc-truth-lin", "sdre-loop")
+#: (iterations per solve, re-solve interval) of the iLQR in the turbulence mode: the pareto front's cheapest setting.
+MC_ILQR = (1, 5)
+
+
+def perturbed_flight(sc, wind: str, flight: int, *, seed: int = 0, uncertainty: float = 0.0, system=None):
+    """``(truth, s0, info)`` of Monte-Carlo flight ``flight`` of ``mpnc montecarlo --wind WIND --seed SEED
+    --uncertainty U``: the system's perturbation (``System.perturbation(sc, wind, uncertainty)``; the
+    helicopter's :func:`mpnc_jax.systems.helicopter.disturbed.helicopter_perturbation`) sampled with
+    the flight's key ``fold_in(PRNGKey(seed), flight)`` (:func:`mpnc_jax.montecarlo.flight_keys`),
+    as :func:`mpnc_jax.montecarlo.one_flight` samples it (jitted here, vmapped there). ``system``:
+    the registry's System (default: looked up by ``sc.name``)."""
+    from mpnc_jax import registry
+    from mpnc_jax.montecarlo import flight_keys
+
+    system = registry.get(sc.name) if system is None else system
+    if system.perturbation is None:
+        raise ValueError(f"system {system.name!r} has no perturbation (no wind levels)")
+    pert = system.perturbation(sc, wind, uncertainty)
+    key = jnp.asarray(flight_keys(seed, int(flight), int(flight) + 1)[0])
+    truth, s0, info = jax.jit(lambda p, k: p.sample(sc.model, sc.s0, k))(pert, key)
+    return truth, s0, {k: float(v) for k, v in info.items()}
+
+
+def sdre_loop_flight(sc, n_steps: int | None = None, *, truth=None, s0=None) -> dict:
+    """The scenario's :class:`~mpnc_jax.control.feedback.SDREController` (its ``act``, jitted) flown
+    through :func:`python_loop_flight`, the NMPC's loop (optionally on a perturbed ``truth`` from
+    ``s0``): the check that the loop reproduces :func:`mpnc_jax.montecarlo.run_montecarlo`'s flights."""
+    from mpnc_jax.control.controller import observe
+    from mpnc_jax.scenario import make_controller
+
+    ctrl = make_controller("sdre", sc)
+    n = sc.n_steps if n_steps is None else int(n_steps)
+    tm = jax.jit(sc.truth.measure) if truth is None else _LoopFns.get(sc).bind(truth).truth_measure
+    state = ctrl.init(sc.model, sc.task, None, None)   # SDRE: no controller state
+    act = jax.jit(lambda m, k: ctrl.act(sc.model, sc.task, state, observe(sc.model, sc.task, m, k), k)[0])
+
+    def policy(s, x, e, k):
+        return np.asarray(act(tm(s), jnp.int32(k))), {}
+
+    s_init = sc.s0 if s0 is None else jnp.asarray(s0)
+    out = python_loop_flight(sc, policy, n, truth=truth, s0=s0,
+                             warmup=lambda: jax.block_until_ready(act(tm(s_init), jnp.int32(0))))
+    out.pop("infos")
+    out.pop("policy_seconds_each")
+    return out
+
+
+def _mc_summary(name: str, rows: list, ref: dict | None, ref_name: str | None) -> dict:
+    """Summary row of one controller's per-flight rows: cost statistics over the flights, crash count,
+    compute; ``ref`` (flight -> cost of another controller): paired difference over the flights
+    neither crashed on."""
+    from mpnc_jax import stats
+
+    costs = [float(r["cost"]) for r in rows]
+    s = stats.summary(costs)
+    out = {"row": f"{name} summary", "controller": name, "flights": len(rows), "cost_mean": s["mean"],
+           "cost_sd": s["sd"] if len(rows) > 1 else None, "cost_min": s["min"], "cost_max": s["max"],
+           "n_crashed": int(sum(bool(r["crashed"]) for r in rows)), "costs": costs,
+           "flight_ids": [int(r["flight"]) for r in rows]}
+    comp = [r.get("flight_compute_s") for r in rows if r.get("flight_compute_s") is not None]
+    if comp:
+        out["flight_compute_mean_s"] = float(np.mean(comp))
+    if ref is not None:
+        common = [r for r in rows if int(r["flight"]) in ref and not r["crashed"] and ref[int(r["flight"])] is not None]
+        if len(common) >= 2:
+            d = stats.paired_difference([float(r["cost"]) for r in common], [ref[int(r["flight"])] for r in common])
+            out.update({f"vs_{ref_name}_n": d["n"], f"vs_{ref_name}_diff_mean": d["mean_diff"],
+                        f"vs_{ref_name}_ci_low": d["ci_low"], f"vs_{ref_name}_ci_high": d["ci_high"],
+                        f"vs_{ref_name}_rel": d["rel_mean_diff"], f"vs_{ref_name}_significant": d["significant"],
+                        f"vs_{ref_name}_wins": int(sum(float(r["cost"]) < ref[int(r["flight"])] for r in common))})
+    return out
+
+
+def run_turbulence(sc, opts, store, *, n: int, sys_settings: dict, quick: bool) -> dict:
+    """``python -m benchmarks peers --wind LEVEL [--flights F]``: the peers on the F Monte-Carlo flights of
+    ``mpnc montecarlo --wind LEVEL --n F --seed S --uncertainty U`` (flight ``i``'s truth plant and
+    initial state reproduced by :func:`perturbed_flight`), one row per controller and flight plus one
+    summary row per controller (mean, sd, min, max over the flights; paired differences against SDRE,
+    flight by flight).
+
+    ``sdre`` and ``ilqr`` (:data:`MC_ILQR`) fly through :func:`mpnc_jax.montecarlo.run_montecarlo` (one
+    vmapped program; its wall time includes the compile); the NMPC variants (``--only``; default
+    ``nmpc-offset-free``) fly flight by flight through :func:`casadi_nmpc_flight` (Python loop,
+    resumable per flight); ``sdre-loop`` (only when named) flies the SDRE through that same loop (the
+    check that the loop reproduces the Monte-Carlo flights).
+    """
+    from mpnc_jax import registry
+    from mpnc_jax.montecarlo import run_montecarlo
+    from mpnc_jax.scenario import make_controller
+
+    system = registry.get(sc.name)
+    wind, F, seed, unc = opts.wind, int(opts.flights), int(opts.mc_seed), float(opts.uncertainty)
+    if F < 1:
+        raise SystemExit(f"python -m benchmarks peers: error: --flights must be >= 1, got {F}")
+    try:
+        pert = system.perturbation(sc, wind, unc) if system.perturbation else None
+    except ValueError as err:
+        raise SystemExit(f"python -m benchmarks peers: error: --wind/--uncertainty: {err}") from None
+    if pert is None:
+        raise SystemExit(f"python -m benchmarks peers: error: system {system.name} has no wind levels")
+    names = list(MC_DEFAULT) if opts.only is None else [k for k in opts.only.split(",")]
+    unknown = [k for k in names if k not in MC_DEFAULT + MC_OPTIONAL]
+    if unknown:
+        raise SystemExit(f"python -m benchmarks peers: error: --only {','.join(unknown)}: the turbulence mode "
+                         f"flies {', '.join(MC_DEFAULT + MC_OPTIONAL)}")
+    sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
+    mc = {"wind": wind, "uncertainty": unc, "mc_seed": seed, "flights": F, "samples": n, **sys_settings}
+    mc_key = f"w={wind}|u={unc:g}|seed={seed}|F={F}|n={n}|{sys_key}"
+    horizon = int(opts.horizon)
+    resolves = _resolves(opts, horizon)
+    per_flight: dict[str, list] = {}
+    batch_rows = []
+
+    def toolkit(name, ctrl, settings):
+        def fn():
+            res = run_montecarlo(sc, ctrl, F, pert, seed, n_steps=n)
+            return {"flight_rows": res.rows, "batch_wall_s": res.wall_seconds}
+        r = store.run(f"mc:{name}|{mc_key}", {"row": f"{name} batch", **settings, **mc}, fn)
+        batch_rows.append({k: v for k, v in r.items() if k != "flight_rows"})
+        if r.get("status") == "ok":
+            per_flight[name] = [{"row": name, **settings, "flight": fr["flight"], "cost": fr["cost"],
+                                 "crashed": fr["crashed"], "crash_reason": fr["crash_reason"],
+                                 "rms_position_error": fr.get("rms_position_error"), **mc}
+                                for fr in r["flight_rows"]]
+
+    if "sdre" in names:
+        toolkit("sdre", make_controller("sdre", sc), {"method": "SDRE", "impl": "mpnc_jax run_montecarlo (vmapped)",
+                                                       **SDRE_INFO})
+    if "ilqr" in names:
+        try:
+            from mpnc_jax.baselines.ilqr import ILQRController, require_diffilqrax
+
+            require_diffilqrax()
+            it, upd = MC_ILQR
+            ctrl = ILQRController.for_scenario(sc, update=upd, max_iter=it)
+            toolkit("ilqr", ctrl, {"method": f"iLQR (diffilqrax), {it} iteration(s) every {upd} samples",
+                                   "impl": "mpnc_jax run_montecarlo (vmapped)", "horizon": ctrl.horizon,
+                                   "update": upd, "max_iter": it,
+                                   "model": "26-state truth plant, nominal parameters (no wind)",
+                                   "state_seen": "full 26-state truth state"})
+        except ImportError as exc:
+            batch_rows.append({"row": "ilqr batch", **_missing("diffilqrax", exc), "status": "skipped"})
+    for name in [k for k in names if k.startswith("nmpc")]:
+        for r_ in resolves:
+            label = _nmpc_label(name, horizon, r_)
+            rows = []
+            for i in range(F):
+                def fn(i=i, name=name, r_=r_):
+                    truth, s0, info = perturbed_flight(sc, wind, i, seed=seed, uncertainty=unc, system=system)
+                    r = casadi_nmpc_flight(sc, n, horizon=horizon, max_iter=NMPC_ITER, max_cpu_time=float(sc.model.dt),
+                                           resolve=r_, between=opts.between, truth=truth, s0=s0,
+                                           **NMPC_VARIANTS[name][0])
+                    return {**_nmpc_fields(r, sc.task), "perturbation": info}
+                settings = {"row": label, "method": "NMPC", "model": _nmpc_model_text(name),
+                            "state_seen": NMPC_STATE_SEEN[name], "horizon": horizon, "resolve": r_,
+                            "between": opts.between if r_ > 1 else None, "flight": i, **mc}
+                rows.append(store.run(f"mc:{label}|f={i}|{mc_key}", settings, fn))
+            per_flight[label] = [r for r in rows if r.get("status") == "ok"]
+    if "sdre-loop" in names:
+        rows = []
+        for i in range(F):
+            def fn(i=i):
+                truth, s0, info = perturbed_flight(sc, wind, i, seed=seed, uncertainty=unc, system=system)
+                r = sdre_loop_flight(sc, n, truth=truth, s0=s0)
+                return _loop_row(r, sc.task)
+            rows.append(store.run(f"mc:sdre-loop|f={i}|{mc_key}", {"row": "sdre-loop", "method": "SDRE",
+                                                                      "impl": "python loop (the NMPC's)", "flight": i,
+                                                                      **SDRE_INFO, **mc}, fn))
+        per_flight["sdre-loop"] = [r for r in rows if r.get("status") == "ok"]
+    ref = {int(r["flight"]): (None if r["crashed"] else float(r["cost"])) for r in per_flight.get("sdre", [])}
+    summaries = [_mc_summary(k, v, ref if ref and k != "sdre" else None, "sdre") for k, v in per_flight.items() if v]
+    flight_rows = [r for v in per_flight.values() for r in v]
+    notes = [f"{describe_system(sys_settings)}: {F} flights of mpnc montecarlo --wind {wind} --n {F} --seed {seed} "
+             f"--uncertainty {unc:g} (flight i = fold_in(PRNGKey({seed}), i)), {n} samples each",
+             "summary rows: mean / sd (ddof 1) / min / max over the flights; vs_sdre_*: paired difference "
+             "(row - SDRE) over the flights neither crashed on, 95 % t interval; *_wins: flights where the row "
+             "costs less than SDRE"]
+    for s in summaries:
+        txt = f"{s['controller']}: {s['cost_mean']:.1f} +/- {s['cost_sd'] or 0:.1f} (n={s['flights']}, " \
+              f"{s['n_crashed']} crashed)"
+        if "vs_sdre_diff_mean" in s:
+            txt += f"; vs SDRE {s['vs_sdre_diff_mean']:+.1f} [{s['vs_sdre_ci_low']:+.1f}, {s['vs_sdre_ci_high']:+.1f}]"
+        notes.append(txt)
+    columns = ["row", "flight", "cost", "crashed", "cost_mean", "cost_sd", "cost_min", "cost_max", "flights",
+               "n_crashed", "flight_compute_s", "flight_compute_mean_s", "update_median_ms", "solve_median_ms",
+               "batch_wall_s", "status"]
+    return {"rows": flight_rows + summaries + batch_rows, "columns": columns, "notes": notes}
 
 
 # --------------------------------------------------------------------------- toolkit flights
@@ -522,6 +831,7 @@ def _loop_row(r: dict, task) -> dict:
     row["update_p95_ms"] = 1e3 * r["policy_p95_seconds"]
     row["updates"] = r["scored_steps"]
     row["flight_compute_s"] = r["policy_total_seconds"]
+    row["flight_compute_cpu_s"] = r["policy_cpu_total_seconds"]
     for k in ("final_offset_ft", "hold_offset_mean_ft"):
         if k in r:
             row[k] = r[k]
@@ -551,8 +861,83 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     ap.add_argument("--epochs", type=int, default=None, help=f"MPNC epochs (default 10; quick {QUICK_EPOCHS})")
     ap.add_argument("--only", default=None, help="comma list of row keys: sdre-jax, sdre-control, mpnc, nmpc, "
                     "nmpc-offset-free, nmpc-truth-lin, nmpc-level, pure-net, pure-net-slow, shooting, "
-                    "shooting-exact (default: all but nmpc-level and shooting-exact)")
+                    "shooting-exact (default: all but nmpc-level and shooting-exact); with --wind: "
+                    f"{', '.join(MC_DEFAULT + MC_OPTIONAL)} (default {','.join(MC_DEFAULT)})")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="network seeds of the MPNC rows (mpnc, pure-net, pure-net-slow), one vmapped program; "
+                         "default 8, quick 2")
+    ap.add_argument("--horizon", type=int, default=25, help="NMPC horizon N (default 25)")
+    ap.add_argument("--resolve", default="1", help="comma list of NMPC re-solve intervals, one row each "
+                    "(samples between IPOPT solves; default 1: every sample)")
+    ap.add_argument("--between", default="lq", choices=list(BETWEEN),
+                    help="NMPC control between re-solves: lq (plan + the solve's time-varying LQ feedback, "
+                         "default) or open-loop (the plan alone)")
+    ap.add_argument("--wind", default=None, metavar="LEVEL",
+                    help="turbulence mode: fly the peers on the --flights Monte-Carlo flights of mpnc montecarlo "
+                         "--wind LEVEL --seed --mc-seed --uncertainty (helicopter: light, moderate, severe, none)")
+    ap.add_argument("--flights", type=int, default=16, help="turbulence mode: flights (default 16)")
+    ap.add_argument("--mc-seed", type=int, default=0, help="turbulence mode: mpnc montecarlo's --seed (default 0)")
+    ap.add_argument("--uncertainty", type=float, default=0.0,
+                    help="turbulence mode: mpnc montecarlo's --uncertainty (default 0)")
+    ap.add_argument("--pareto-rows", action="store_true",
+                    help="fly only the NMPC rows of python -m benchmarks pareto (pareto_items: horizon x "
+                         "re-solve interval) into DIR/pareto.jsonl, which pareto --out DIR then resumes")
     return ap
+
+
+def _resolves(opts, horizon: int) -> list[int]:
+    """``--resolve`` as a list of ints in ``1 .. horizon`` (SystemExit otherwise)."""
+    try:
+        vals = [int(v) for v in str(opts.resolve).split(",")]
+    except ValueError:
+        vals = []
+    if not vals or any(not 1 <= v <= horizon for v in vals):
+        raise SystemExit(f"python -m benchmarks peers: error: --resolve {opts.resolve!r}: a comma list of integers "
+                         f"in 1 .. --horizon ({horizon})")
+    return vals
+
+
+def _nmpc_label(key: str, horizon: int, resolve: int) -> str:
+    """Row name of an NMPC variant: ``nmpc-offset-free``, ``nmpc-offset-free N15 r5`` (N and r when not 25 / 1)."""
+    return key + (f" N{horizon}" if horizon != 25 else "") + (f" r{resolve}" if resolve != 1 else "")
+
+
+#: IPOPT iteration limit of every NMPC row (the CPU-time limit is the sample time).
+NMPC_ITER = 30
+
+
+def _nmpc_model_text(key: str) -> str:
+    return NMPC_VARIANTS[key][1].replace("OFFSET_FREE_GAIN", f"{OFFSET_FREE_GAIN:g}")
+
+
+def _nmpc_fields(r: dict, task) -> dict:
+    """Row fields of a :func:`casadi_nmpc_flight` result."""
+    row = _loop_row(r, task)
+    row.update({k: r[k] for k in ("build_seconds", "iterations_median", "iterations_p95", "failures",
+                                  "ipopt_options", "solves", "resolve", "between")})
+    row["update_median_ms"] = 1e3 * r["update_seconds"]
+    row["update_p95_ms"] = 1e3 * r["update_p95_seconds"]
+    row["between_median_ms"] = None if r["between_seconds"] is None else 1e3 * r["between_seconds"]
+    row["updates"] = r["solves"]
+    row["solve_median_ms"] = 1e3 * r["solve_seconds"]
+    row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
+    row["solve_total_s"] = r["solve_total_seconds"]
+    row["solve_cpu_median_ms"] = 1e3 * r["solve_cpu_seconds"]
+    row["solve_cpu_p95_ms"] = 1e3 * r["solve_cpu_p95_seconds"]
+    row["ipopt_statuses"] = r["statuses"]
+    if "bias_final" in r:
+        row["bias_final"] = [float(v) for v in r["bias_final"]]
+    return row
+
+
+def _seed_fields(sc, controller, n: int, n_seeds: int) -> dict:
+    """:func:`benchmarks.seeds.seed_row` fields of ``controller`` flown over network seeds ``0 .. n_seeds - 1``
+    (one vmapped program, :func:`benchmarks.seeds.fly_seeds`), prefixed where they would clash."""
+    from benchmarks.seeds import fly_seeds, seed_row
+    from mpnc_jax.scenario import flight_spec
+
+    res = fly_seeds(flight_spec(sc, controller, int(n)), sc.s0, n_seeds)
+    return seed_row(res, float(sc.model.dt), getattr(sc.monitor, "reasons", None))
 
 
 def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
@@ -571,6 +956,13 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     from mpnc_jax.scenario import make_controller, mpnc_controller
 
     opts = options(quick).parse_args(list(argv or []))
+    from benchmarks.seeds import DEFAULT_SEEDS, QUICK_SEEDS, check_seeds
+
+    n_seeds = check_seeds(opts.seeds if opts.seeds is not None else (QUICK_SEEDS if quick else DEFAULT_SEEDS),
+                          "python -m benchmarks peers")
+    if opts.horizon < 1:
+        raise SystemExit(f"python -m benchmarks peers: error: --horizon must be >= 1, got {opts.horizon}")
+    resolves = _resolves(opts, opts.horizon)
 
     t0 = time.perf_counter()
     _, sc, sys_settings = load_scenario(opts.system, opts.speed)
@@ -578,6 +970,14 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
     dt = float(sc.model.dt)
     n = opts.steps or (min(QUICK_STEPS, sc.n_steps) if quick else sc.n_steps)
     epochs = opts.epochs or (QUICK_EPOCHS if quick else 10)
+    if opts.pareto_rows:
+        return _pareto_rows_only(sc, out, steps=opts.steps, quick=quick, sys_settings=sys_settings)
+    if opts.wind is not None:
+        store = RowStore(out, "peers")
+        try:
+            return run_turbulence(sc, opts, store, n=n, sys_settings=sys_settings, quick=quick)
+        finally:
+            store.close()
     only = set(opts.only.split(",")) if opts.only else None
     store = RowStore(out, "peers")
     base = {**sys_settings, "samples": n, "horizon": 25, "update": 5, "epochs": epochs}
@@ -634,68 +1034,69 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
 
     # ---- MPNC level 3, paper settings (the plant package's optimizer: an Optimizer value,
     # so the alpha = 1 flight reuses the compiled update, alpha being a leaf)
-    def mpnc():
-        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs), n, chunked=True)
+    def seeded(ctrl):
+        """Seed 0 with the chunked driver (compute, per-update latency), then all seeds as one vmapped
+        program (cost statistics): ``cost`` is the mean over the seeds, ``seed0_cost`` the chunked flight's."""
+        r, _ = toolkit_flight(sc, ctrl, n, chunked=True)
+        r["seed0_cost"] = r.pop("cost")
+        r.update(_seed_fields(sc, ctrl, n, n_seeds))
+        r["cost"] = r["cost_mean"]
+        r["crashed"] = bool(r["n_crashed"])
         return r
 
+    def mpnc():
+        return seeded(mpnc_controller(sc, level="3", epochs=epochs))
+
     if want("mpnc"):
-        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 0.7}, mpnc)
+        add("mpnc", {"method": "MPNC level 3", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base, "alpha": 0.7,
+                     "seeds": n_seeds}, mpnc)
 
-    # ---- CasADi NMPC variants (NMPC_VARIANTS; nmpc-level, the issue-13 model, only when named)
-    nmpc_iter, nmpc_cpu = 30, dt
+    # ---- CasADi NMPC variants (NMPC_VARIANTS; nmpc-level, the issue-13 model, only when named),
+    # one row per --resolve interval
+    nmpc_iter, nmpc_cpu, nmpc_N = NMPC_ITER, dt, int(opts.horizon)
 
-    def nmpc_row(key):
+    def nmpc_row(key, r_):
         def fn():
-            r = casadi_nmpc_flight(sc, n, horizon=25, max_iter=nmpc_iter, max_cpu_time=nmpc_cpu,
-                                   **NMPC_VARIANTS[key][0])
-            row = _loop_row(r, sc.task)
-            row.update({k: r[k] for k in ("build_seconds", "iterations_median", "iterations_p95", "failures",
-                                          "ipopt_options")})
-            row["solve_median_ms"] = 1e3 * r["solve_seconds"]
-            row["solve_p95_ms"] = 1e3 * r["solve_p95_seconds"]
-            row["solve_total_s"] = r["solve_total_seconds"]
-            row["solve_cpu_median_ms"] = 1e3 * r["solve_cpu_seconds"]
-            row["solve_cpu_p95_ms"] = 1e3 * r["solve_cpu_p95_seconds"]
-            row["ipopt_statuses"] = r["statuses"]
-            if "bias_final" in r:
-                row["bias_final"] = [float(v) for v in r["bias_final"]]
-            return row
+            r = casadi_nmpc_flight(sc, n, horizon=nmpc_N, max_iter=nmpc_iter, max_cpu_time=nmpc_cpu, resolve=r_,
+                                   between=opts.between, **NMPC_VARIANTS[key][0])
+            return _nmpc_fields(r, sc.task)
         return fn
 
     for key in NMPC_VARIANTS:
         if key == "nmpc-level" and (only is None or key not in only):
             continue
-        if want(key):
-            add(key, {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting, RK4 (exact Hessian)",
-                      "model": NMPC_VARIANTS[key][1].replace("OFFSET_FREE_GAIN", f"{OFFSET_FREE_GAIN:g}"),
-                      "state_seen": NMPC_STATE_SEEN[key], **base, "update": 1, "epochs": 0,
-                      "terminal_cost": "SDRE P at the previous plan's predicted end state",
-                      "warm_start": "primal + dual (shifted), warm_start_init_point yes",
-                      "ipopt_max_iter": nmpc_iter, "ipopt_max_cpu_time_s": nmpc_cpu, "rk4_substeps": 1},
-                nmpc_row(key), needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
+        if not want(key):
+            continue
+        for r_ in resolves:
+            add(_nmpc_label(key, nmpc_N, r_),
+                {"method": "NMPC", "impl": "CasADi+IPOPT multiple shooting, RK4 (exact Hessian)",
+                 "model": _nmpc_model_text(key), "state_seen": NMPC_STATE_SEEN[key], **base, "horizon": nmpc_N,
+                 "update": r_, "epochs": 0,
+                 **({"resolve": r_, "between": opts.between} if r_ != 1 else {}),
+                 "terminal_cost": "SDRE P at the previous plan's predicted end state",
+                 "warm_start": "primal + dual (shifted), warm_start_init_point yes",
+                 "ipopt_max_iter": nmpc_iter, "ipopt_max_cpu_time_s": nmpc_cpu, "rk4_substeps": 1},
+                nmpc_row(key, r_), needs="casadi", applies=lambda: _nmpc_applies(sc, check_scenario))
 
     # ---- ablations
     def pure_net():
-        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0), n, chunked=True)
-        return r
+        return seeded(mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0))
 
     if want("pure-net"):
         add("pure-net", {"method": "pure network (alpha=1)", "impl": "mpnc_jax", **TRUTH_ROLLOUT_INFO, **base,
-                         "alpha": 1.0}, pure_net)
+                         "alpha": 1.0, "seeds": n_seeds}, pure_net)
 
     # the paper's rates were chosen with the SDRE term in the loop; without it the first
     # gradient step can overshoot, so the full run also flies the pure network at a tenth of them
     slow = mpnc_optimizer(sc).scaled(0.1)
 
     def pure_net_slow():
-        r, _ = toolkit_flight(sc, mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0, optimizer=slow), n,
-                              chunked=True)
-        return r
+        return seeded(mpnc_controller(sc, level="3", epochs=epochs, alpha=1.0, optimizer=slow))
 
     if (only is None and not quick) or (only is not None and "pure-net-slow" in only):
         add("pure-net-slow", {"method": "pure network (alpha=1), rates / 10", "impl": "mpnc_jax",
-                              **TRUTH_ROLLOUT_INFO, **base,
-                              "alpha": 1.0, "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
+                              **TRUTH_ROLLOUT_INFO, **base, "alpha": 1.0, "seeds": n_seeds,
+                              "learning_rate": float(slow.hyperparams["learning_rate"])}, pure_net_slow)
 
     def shooting():
         ctrl = ShootingMPC.create(sc.weights, horizon=25, update=5, epochs=epochs, strategy=SDCJacobian(),
@@ -733,7 +1134,7 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                      f"{'ok' if sc_row['match_ok'] else 'FAILED'}), max |du| = {sc_row['match_max_du_rad']:.2e} rad; "
                      f"dlqr {1e3 * sc_row['dlqr_seconds']:.2f} ms per call, {100 * sc_row['dlqr_fraction']:.0f}% "
                      f"of the loop, {sc_row['dlqr_failures']} fallbacks")
-    for key in NMPC_VARIANTS:
+    for key in [r["row"] for r in rows if r["row"].startswith("nmpc")]:
         nm = by.get(key, {})
         if "solve_median_ms" in nm:
             notes.append(f"{key}: IPOPT alone {nm['solve_median_ms']:.1f} ms median / {nm['solve_p95_ms']:.1f} ms p95 "
@@ -741,13 +1142,19 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
                          f"{nm['updates']} solves not successful (statuses {nm['ipopt_statuses']}); build "
                          f"{nm['build_seconds']:.1f} s; final hover offset "
                          f"{nm.get('final_offset_ft', float('nan')):.2f} ft")
-    if any(k in by for k in NMPC_VARIANTS):
+    if any(k.startswith("nmpc") for k in by):
         notes.append("NMPC: terminal weight = SDRE P at the previous plan's predicted end state; yaw error unwrapped "
                      "once per solve; hard control bounds (no R_sat term needed); IPOPT options in each row")
     notes.append("update_*_ms: MPNC/pure-net/shooting one training update (every 5 samples); NMPC one solve "
-                 "incl. targets + P (every sample); SDRE rows per-sample control time. ratio: python-control "
-                 "loop wall / mpnc_jax SDRE flight wall (compile excluded from both)")
-    columns = ["row", "method", "impl", "model", "state_seen", "samples", "cost", "crashed", "crash_time_s",
+                 "incl. targets + P (every sample, or every r samples in the rows 'r<r>': there also the LQ gains "
+                 "along the plan; between_median_ms the samples in between); SDRE rows per-sample control time. "
+                 "ratio: python-control loop wall / mpnc_jax SDRE flight wall (compile excluded from both)")
+    if any("n_seeds" in r for r in rows):
+        notes.append(f"MPNC rows (mpnc, pure-net*): cost = mean over {n_seeds} network seeds (PRNGKey(0..{n_seeds - 1}), "
+                     "one vmapped program; cost_sd/min/max, n_crashed beside it); compute and latency from seed 0's "
+                     "chunked flight (seed0_cost)")
+    columns = ["row", "method", "impl", "model", "state_seen", "samples", "cost", "cost_sd", "n_seeds", "crashed",
+               "crash_time_s",
                "crash_reason", "final_offset_ft", "hold_offset_mean_ft", "update_median_ms", "update_p95_ms",
                "updates", "flight_compute_s", "compute_per_sample_ms", "wall_seconds",
                "compile_seconds", "ratio", "status"]
@@ -755,14 +1162,19 @@ def run(quick: bool = False, out: str | None = None, argv=()) -> dict:
 
 
 # --------------------------------------------------------------------------- rows of benchmarks pareto
-#: (variant, horizon) of the NMPC rows of ``python -m benchmarks pareto`` (re-solved every sample).
-PARETO_NMPC = (("nmpc", 25), ("nmpc-offset-free", 25), ("nmpc", 15), ("nmpc-offset-free", 15))
+#: (variant, horizon, re-solve interval) of the NMPC rows of ``python -m benchmarks pareto``.
+PARETO_NMPC = (("nmpc", 25, 1), ("nmpc-offset-free", 25, 1), ("nmpc", 15, 1), ("nmpc-offset-free", 15, 1),
+               ("nmpc", 25, 5), ("nmpc-offset-free", 25, 5), ("nmpc", 15, 5), ("nmpc-offset-free", 15, 5))
+#: The quick run's subset: every sample at N 25, and every 5 samples at N 15.
+PARETO_NMPC_QUICK = (("nmpc", 25, 1), ("nmpc", 15, 5))
 
 
 def pareto_items(sc, *, steps, quick: bool, sys_key: str) -> list:
-    """``(key, settings, fn)`` rows for :mod:`benchmarks.pareto`: the NMPC variants (helicopter with
-    casadi only; none otherwise). ``compute_s`` is the flight's policy time (every solve with its
-    targets and terminal weight), the quantity MPNC's row reports for its flight."""
+    """``(key, settings, fn)`` rows for :mod:`benchmarks.pareto`: the NMPC variants, horizon x re-solve
+    interval (:data:`PARETO_NMPC`; helicopter with casadi only; none otherwise). ``compute_s`` is the
+    flight's policy time (every solve with its targets and terminal weight, the LQ gains along the plan
+    and the controls between solves), the quantity MPNC's row reports for its flight; the latency is
+    per solve sample. Between re-solves the plan + LQ feedback (:data:`BETWEEN`'s default)."""
     try:
         import casadi  # noqa: F401
         from mpnc_jax.systems.helicopter.nmpc_casadi import check_scenario
@@ -772,19 +1184,43 @@ def pareto_items(sc, *, steps, quick: bool, sys_key: str) -> list:
         return []
     n = sc.n_steps if steps is None else min(int(steps), sc.n_steps)
     items = []
-    for variant, horizon in (PARETO_NMPC[:1] if quick else PARETO_NMPC):
+    for variant, horizon, resolve in (PARETO_NMPC_QUICK if quick else PARETO_NMPC):
         opts, model_info = NMPC_VARIANTS[variant]
-        settings = {"controller": variant, "label": f"{variant} N{horizon}", "horizon": horizon, "update": 1,
+        label = f"{variant} N{horizon}" + (f" r{resolve}" if resolve != 1 else "")
+        settings = {"controller": variant, "label": label, "horizon": horizon, "update": resolve,
                     "steps": n, "sees": f"{model_info}; {NMPC_STATE_SEEN[variant]}"}
+        if resolve != 1:
+            settings.update(resolve=resolve, between="lq")
 
-        def fn(opts=opts, horizon=horizon):
-            r = casadi_nmpc_flight(sc, n, horizon=horizon, **opts)
+        def fn(opts=opts, horizon=horizon, resolve=resolve):
+            r = casadi_nmpc_flight(sc, n, horizon=horizon, resolve=resolve, **opts)
             return {"cost_mean": r["cost"], "n_seeds": 1, "n_crashed": int(bool(r["crashed"])),
-                    "compute_s": r["policy_total_seconds"], "wall_s": r["wall_seconds"],
-                    "latency_median_ms": 1e3 * r["policy_seconds"], "latency_p95_ms": 1e3 * r["policy_p95_seconds"],
-                    "latency_kind": "per update (one IPOPT solve + targets + terminal P)",
+                    "compute_s": r["policy_total_seconds"], "compute_cpu_s": r["policy_cpu_total_seconds"],
+                    "wall_s": r["wall_seconds"],
+                    "latency_median_ms": 1e3 * r["update_seconds"], "latency_p95_ms": 1e3 * r["update_p95_seconds"],
+                    "latency_kind": "per update (one IPOPT solve + targets + terminal P"
+                                    + (" + LQ gains along the plan)" if resolve != 1 else ")"),
+                    "solve_median_ms": 1e3 * r["solve_seconds"], "solves": r["solves"],
+                    "between_median_ms": None if r["between_seconds"] is None else 1e3 * r["between_seconds"],
                     "ipopt_cpu_median_ms": 1e3 * r["solve_cpu_seconds"], "ipopt_failures": r["failures"],
                     "iterations_median": r["iterations_median"]}
 
-        items.append((f"{variant}|N={horizon}|steps={n}|{sys_key}", settings, fn))
+        key = f"{variant}|N={horizon}|" + (f"resolve={resolve}|" if resolve != 1 else "") + f"steps={n}|{sys_key}"
+        items.append((key, settings, fn))
     return items
+
+
+def _pareto_rows_only(sc, out, *, steps, quick: bool, sys_settings: dict) -> dict:
+    """``peers --pareto-rows``: the :func:`pareto_items` rows alone, into ``out/pareto.jsonl`` (the store of
+    ``python -m benchmarks pareto --out`` with the same keys, so that a pareto run resumes them)."""
+    sys_key = "|".join(f"{k}={v}" for k, v in sys_settings.items())
+    items = pareto_items(sc, steps=steps, quick=quick, sys_key=sys_key)
+    store = RowStore(out, "pareto", progress_desc="pareto NMPC rows", total=len(items))
+    rows = [store.run(key, settings, fn) for key, settings, fn in items]
+    store.close()
+    return {"rows": rows, "columns": ["label", "controller", "horizon", "update", "cost_mean", "compute_s",
+                                      "latency_median_ms", "latency_p95_ms", "solve_median_ms", "solves",
+                                      "between_median_ms", "iterations_median", "ipopt_failures", "n_crashed",
+                                      "sees", "status"],
+            "notes": [f"{describe_system(sys_settings)}: the NMPC rows of python -m benchmarks pareto only "
+                      f"({len(items)} rows; pareto --out with the same DIR resumes them)"]}

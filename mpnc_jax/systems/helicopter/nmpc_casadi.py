@@ -44,13 +44,23 @@ one horizon). ``P`` is a parameter (the benchmark passes the SDRE Riccati soluti
 at the predicted state at the horizon's end, eq. 10's ``P(x[t+N])``; see
 :meth:`CasadiNMPC.terminal_state_guess`).
 
-Warm start: the previous primal solution shifted by one sample (last interval
-repeated), its first node replaced by the measurement, and (``warm_start_dual``,
-default) the previous bound and constraint multipliers ``lam_x``, ``lam_g`` shifted
-the same way, passed with IPOPT ``warm_start_init_point yes`` (and the warm-start
+Warm start: the previous primal solution shifted by the samples elapsed since it
+(``solve(..., elapsed=m)``, default one; the last node / interval repeated ``m`` times),
+its first node replaced by the measurement, and (``warm_start_dual``, default) the
+previous bound and constraint multipliers ``lam_x``, ``lam_g`` shifted the same way, passed with IPOPT ``warm_start_init_point yes`` (and the warm-start
 pushes and ``mu_init`` of :data:`WARM_START_OPTIONS`). IPOPT with ``print_level 0``,
 exact Hessian (CasADi AD), ``max_iter`` and ``max_cpu_time`` per solve; a solve that
 stops on those limits returns its last iterate, flagged ``success=False`` in the info.
+
+Between re-solves (a flight that solves every ``resolve`` samples only,
+``benchmarks.peers.casadi_nmpc_flight``): :meth:`CasadiNMPC.plan_feedback` gives the
+time-varying LQ feedback of the last solution, the Riccati recursion of the NLP's own
+Gauss-Newton approximation along the returned plan (dynamics ``F`` linearized at
+``(X_j, U_j)`` with the solve's correction; stage weight ``J_e' Q J_e`` and terminal
+``J_e' P J_e`` with ``J_e = de/dX`` of the tracking error, eq. 14's dependence on the
+predicted attitude included; ``R``), i.e. the first-order sensitivity of the optimal
+plan to the state where no control bound is active. Sample ``k_s + j`` then applies
+``U_j - K_j (x - X_j)``, clipped to the box.
 
 Scenario: :func:`check_scenario` says whether a :class:`mpnc_jax.scenario.Scenario`
 is one this NMPC can model (the helicopter's: a ``HelicopterPlant`` model flying a
@@ -283,6 +293,15 @@ class CasadiNMPC:
         fx = self.f(xs, us)
         self.f_jac = ca.Function("f_jac", [xs, us], [fx, ca.jacobian(fx, xs), ca.jacobian(fx, us)])
         self.F = F = rk4_map(corrected_dynamics(self.f), self.dt, substeps)
+        fi = [ca.SX.sym(F.name_in(i), F.size_in(i)) for i in range(F.n_in())]
+        Fo = F(*fi)
+        #: ``(x, u, c, Dx, Du, x_lin, u_lin) -> (dF/dx, dF/du)``: the discrete model's Jacobians.
+        self.F_jac = ca.Function("F_jac", fi, [ca.jacobian(Fo, fi[0]), ca.jacobian(Fo, fi[1])])
+        xe, te = ca.SX.sym("x", nx), ca.SX.sym("t", TARGET_WIDTH)
+        ee = xe - _desired(ca, xe, te, theta_trim, phi_trim)
+        #: ``(x, target row) -> de/dx``: the tracking error's Jacobian (eq. 14 on the predicted state).
+        self.e_jac = ca.Function("e_jac", [xe, te], [ca.jacobian(ee, xe)])
+        self._Q, self._R = Q, R
 
         X = ca.SX.sym("X", nx, N + 1)
         U = ca.SX.sym("U", nu, N)
@@ -322,31 +341,38 @@ class CasadiNMPC:
         self._w = None
         self._lam_x = None
         self._lam_g = None
+        self._last = None   # (targets, P, correction) of the last solve (plan_feedback)
 
     def reset(self):
         """Forget the warm start (primal and dual)."""
         self._w = self._lam_x = self._lam_g = None
+        self._last = None
 
     def _unpack(self, w):
         X = np.asarray(w[: self._n_xvars]).reshape(self.N + 1, self.nx)
         U = np.asarray(w[self._n_xvars:]).reshape(self.N, self.nu)
         return X, U
 
-    def _shift(self, w, first=None):
-        """Shift a primal-shaped vector (X nodes, then U) one sample; last node / interval repeated."""
+    @staticmethod
+    def _shift_rows(a, m: int):
+        """Rows of ``a`` shifted ``m`` ahead, the last row repeated ``m`` times at the end."""
+        return np.concatenate([a[m:], np.repeat(a[-1:], m, axis=0)])
+
+    def _shift(self, w, first=None, m: int = 1):
+        """Shift a primal-shaped vector (X nodes, then U) ``m`` samples; last node / interval repeated."""
         Xp, Up = self._unpack(w)
-        X = np.concatenate([Xp[1:], Xp[-1:]])
-        U = np.concatenate([Up[1:], Up[-1:]])
+        X = self._shift_rows(Xp, m)
+        U = self._shift_rows(Up, m)
         if first is not None:
             X[0] = first
         return np.concatenate([X.ravel(), U.ravel()])
 
-    def _initial_guess(self, x0):
+    def _initial_guess(self, x0, m: int = 1):
         if self._w is None:
             X = np.tile(x0, (self.N + 1, 1))
             U = np.zeros((self.N, self.nu))
             return np.concatenate([X.ravel(), U.ravel()])
-        return self._shift(self._w, first=x0)
+        return self._shift(self._w, first=x0, m=m)
 
     def terminal_state_guess(self) -> np.ndarray | None:
         """``(12,)`` the state the previous plan predicts at the end of the next horizon
@@ -388,7 +414,7 @@ class CasadiNMPC:
         c = self._correction(correction)
         return np.asarray(self.F(np.asarray(x, dtype=float), np.asarray(u, dtype=float), *c)).ravel()
 
-    def solve(self, x0, targets, P, correction=None) -> tuple[np.ndarray, dict[str, Any]]:
+    def solve(self, x0, targets, P, correction=None, elapsed: int = 1) -> tuple[np.ndarray, dict[str, Any]]:
         """One NMPC update from measured controller state ``x0 (12,)``.
 
         Args:
@@ -399,6 +425,8 @@ class CasadiNMPC:
           correction: None (the model alone) or ``(c (12,), Dx (12, 12), Du (12, 4),
             x_lin (12,), u_lin (4,))``: the model becomes
             ``f(x, u) + c + Dx (x - x_lin) + Du (u - u_lin)`` over the whole horizon.
+          elapsed: samples since the previous solve (1 .. N): the primal and dual warm
+            starts are shifted by that many samples.
 
         Returns ``(u0 (4,), info)``: the first control deviation of the solution and
         ``{"success", "status", "iterations", "seconds", "cost", "X" (N + 1, 12),
@@ -414,18 +442,21 @@ class CasadiNMPC:
                              f"expected ({self.nx},), ({self.N + 1}, {TARGET_WIDTH}), ({self.nx}, {self.nx})")
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(targets)) and np.all(np.isfinite(P))):
             raise ValueError("CasadiNMPC.solve: non-finite input")
+        if not (isinstance(elapsed, (int, np.integer)) and 1 <= elapsed <= self.N):
+            raise ValueError(f"CasadiNMPC.solve: elapsed must be an integer in 1 .. N = {self.N}, got {elapsed!r}")
+        m = int(elapsed)
         corr = self._correction(correction)
         # yaw wrap resolved once per solve (module docstring)
         two_pi = 2.0 * math.pi
         targets[:, 6] += two_pi * np.round((x0[design.IPSI] - targets[0, 6]) / two_pi)
         p = np.concatenate([x0, targets.T.ravel(order="F"), P.ravel(order="F"), corr[0], corr[1].ravel(order="F"),
                             corr[2].ravel(order="F"), corr[3], corr[4]])
-        w0 = self._initial_guess(x0)
+        w0 = self._initial_guess(x0, m)
         args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=np.zeros(self._ng), ubg=np.zeros(self._ng))
         if self.warm_start_dual and self._lam_x is not None:
-            args["lam_x0"] = self._shift(self._lam_x)
+            args["lam_x0"] = self._shift(self._lam_x, m=m)
             lg = self._lam_g.reshape(self.N + 1, self.nx)
-            args["lam_g0"] = np.concatenate([lg[1:], lg[-1:]]).ravel()
+            args["lam_g0"] = self._shift_rows(lg, m).ravel()
         t0, c0 = time.perf_counter(), time.process_time()
         sol = self._solver(**args)
         seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
@@ -439,8 +470,47 @@ class CasadiNMPC:
             if np.all(np.isfinite(lam_x)) and np.all(np.isfinite(lam_g)):
                 self._lam_x, self._lam_g = lam_x, lam_g
         X, U = self._unpack(w if finite else w0)
+        self._last = (targets, P, corr)
         info = {"success": bool(st.get("success", False)) and finite, "status": str(st.get("return_status", "")),
                 "iterations": int(st.get("iter_count", -1)), "seconds": seconds, "cpu_seconds": cpu_seconds,
                 "cost": float(sol["f"]) if finite else float("nan"), "X": X, "U": U}
         return np.clip(U[0], self._lbw[self._n_xvars:self._n_xvars + self.nu],
                        self._ubw[self._n_xvars:self._n_xvars + self.nu]), info
+
+    def plan_feedback(self, X, U, steps: int) -> np.ndarray:
+        """``(steps, 4, 12)`` LQ feedback gains ``K_0 .. K_{steps-1}`` along plan ``X (N + 1, 12)``,
+        ``U (N, 4)`` of the last :meth:`solve` (its targets, terminal weight and correction).
+
+        Backward Riccati recursion of the NLP's Gauss-Newton approximation (module docstring):
+        ``S_N = J_N' P J_N``; ``K_j = (R + B_j' S B_j)^-1 B_j' S A_j``,
+        ``S_j = J_j' Q J_j + A_j' S (A_j - B_j K_j)`` with ``A_j, B_j`` the Jacobians of the
+        discrete (corrected) model at ``(X_j, U_j)`` and ``J_j = de/dX`` at ``X_j`` with the
+        solve's (yaw-unwrapped) target row ``j``. The control of sample ``j`` after the solve is
+        ``U_j - K_j (x - X_j)``. ``steps`` in ``1 .. N``.
+        """
+        if self._last is None:
+            raise ValueError("CasadiNMPC.plan_feedback: no solve yet")
+        steps = int(steps)
+        if not 1 <= steps <= self.N:
+            raise ValueError(f"CasadiNMPC.plan_feedback: steps must lie in 1 .. N = {self.N}, got {steps}")
+        T, P, corr = self._last
+        Q, R = self._Q, self._R
+        JN = np.asarray(self.e_jac(X[self.N], T[self.N]))
+        S = JN.T @ P @ JN
+        K = [None] * self.N
+        for j in range(self.N - 1, -1, -1):
+            A, B = (np.asarray(a) for a in self.F_jac(X[j], U[j], *corr))
+            BS = B.T @ S
+            K[j] = np.linalg.solve(R + BS @ B, BS @ A)
+            if j == 0:
+                break
+            Jj = np.asarray(self.e_jac(X[j], T[j]))
+            S = Jj.T @ Q @ Jj + A.T @ S @ (A - B @ K[j])
+            S = 0.5 * (S + S.T)
+        return np.stack(K[:steps])
+
+    def clip(self, u) -> np.ndarray:
+        """``u (4,)`` deviation from trim clipped to the control box."""
+        lo = self._lbw[self._n_xvars:self._n_xvars + self.nu]
+        hi = self._ubw[self._n_xvars:self._n_xvars + self.nu]
+        return np.clip(np.asarray(u, dtype=float), lo, hi)
