@@ -627,7 +627,7 @@ def _mc_summary(name: str, rows: list, ref: dict | None, ref_name: str | None) -
     out = {"row": f"{name} summary", "controller": name, "flights": len(rows), "cost_mean": s["mean"],
            "cost_sd": s["sd"] if len(rows) > 1 else None, "cost_min": s["min"], "cost_max": s["max"],
            "n_crashed": int(sum(bool(r["crashed"]) for r in rows)), "costs": costs,
-           "flight_ids": [int(r["flight"]) for r in rows]}
+           "flight_ids": [int(r["flight"]) for r in rows], "status": "ok"}
     comp = [r.get("flight_compute_s") for r in rows if r.get("flight_compute_s") is not None]
     if comp:
         out["flight_compute_mean_s"] = float(np.mean(comp))
@@ -691,7 +691,7 @@ def run_turbulence(sc, opts, store, *, n: int, sys_settings: dict, quick: bool) 
         if r.get("status") == "ok":
             per_flight[name] = [{"row": name, **settings, "flight": fr["flight"], "cost": fr["cost"],
                                  "crashed": fr["crashed"], "crash_reason": fr["crash_reason"],
-                                 "rms_position_error": fr.get("rms_position_error"), **mc}
+                                 "rms_position_error": fr.get("rms_position_error"), **mc, "status": "ok"}
                                 for fr in r["flight_rows"]]
 
     if "sdre" in names:

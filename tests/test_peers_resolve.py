@@ -187,3 +187,43 @@ def test_loop_reproduces_the_montecarlo_flights(heli):
             np.testing.assert_allclose(v, mc[k], rtol=1e-12)
         assert abs(r["cost"] - nominal) > 1e-3 * nominal
     assert res.rows[0]["cost"] != res.rows[2]["cost"]
+
+
+def test_pareto_items_offer_horizon_by_resolve(heli):
+    """pareto gets NMPC rows for N in {25, 15} x r in {1, 5}, plain and offset-free; the r = 1 keys are
+    the former ones (stores written before resume them), quick mode a two-row subset. Nothing is flown."""
+    from benchmarks.peers import pareto_items
+
+    _, sc = heli
+    items = pareto_items(sc, steps=None, quick=False, sys_key="S")
+    got = {(s["controller"], s["horizon"], s["update"]) for _, s, _ in items}
+    assert got == {(v, N, r) for v in ("nmpc", "nmpc-offset-free") for N in (25, 15) for r in (1, 5)}
+    keys = [k for k, _, _ in items]
+    assert "nmpc|N=25|steps=450|S" in keys and "nmpc-offset-free|N=15|resolve=5|steps=450|S" in keys
+    assert len(set(keys)) == len(keys)
+    quick = pareto_items(sc, steps=60, quick=True, sys_key="S")
+    assert [s["label"] for _, s, _ in quick] == ["nmpc N25", "nmpc N15 r5"]
+
+
+@pytest.mark.timeout(120)
+def test_turbulence_mode_rows_pair_flight_by_flight(heli):
+    """peers --wind light --flights 2: per-flight rows and summaries; the SDRE through the loop has the
+    run_montecarlo SDRE's per-flight costs (rtol 1e-9, as above), the NMPC row solves every r samples."""
+    from benchmarks import peers
+
+    rep = peers.run(argv=["--wind", "light", "--flights", "2", "--steps", "8", "--horizon", "5", "--resolve", "4",
+                          "--only", "sdre,sdre-loop,nmpc-offset-free"])
+    flights = [r for r in rep["rows"] if "flight" in r and "summary" not in r["row"]]
+    by = {}
+    for r in flights:
+        assert r["status"] == "ok", r
+        by.setdefault(r["row"], {})[r["flight"]] = r
+    assert set(by) == {"sdre", "sdre-loop", "nmpc-offset-free N5 r4"} and all(len(v) == 2 for v in by.values())
+    for i in (0, 1):
+        np.testing.assert_allclose(by["sdre-loop"][i]["cost"], by["sdre"][i]["cost"], rtol=1e-9)
+        assert by["nmpc-offset-free N5 r4"][i]["solves"] == 2
+    assert by["sdre"][0]["cost"] != by["sdre"][1]["cost"]
+    summ = {r["controller"]: r for r in rep["rows"] if r["row"].endswith("summary")}
+    assert summ["sdre"]["flights"] == 2 and summ["sdre"]["n_crashed"] == 0
+    np.testing.assert_allclose(summ["sdre"]["cost_mean"], np.mean([by["sdre"][i]["cost"] for i in (0, 1)]))
+    assert "vs_sdre_diff_mean" in summ["nmpc-offset-free N5 r4"]
