@@ -727,7 +727,7 @@ def _add_mpnc_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-cost-to-go", action="store_true", help="drop the SDRE cost-to-go e'P(x)e")
     g.add_argument("--lr", type=float, default=None,
                    help="initial learning rate of the MPNC optimizer: the system's rates scaled to start at LR "
-                        "(default: the system's; helicopter 2e-6)")
+                        "(default: the system's; helicopter 6e-6, 2e-6 before session 6)")
     g.add_argument("--seed", type=int, default=0, help="PRNG seed of the network initialization")
 
 

@@ -102,8 +102,8 @@ def delta_bar_delta(
 
     The state is ``(DeltaBarDeltaState, optax.ScaleState)`` (an ``optax.chain``).
     Rates are weight change per unit gradient, so they must match the cost's scale
-    (the helicopter uses 2e-6, ``mpnc_jax.systems.helicopter.scenario.HELICOPTER_DBD``; these defaults
-    diverge there).
+    (the helicopter uses 6e-6: ``mpnc_jax.systems.helicopter.scenario.HELICOPTER_OPTIMIZER``; these
+    defaults diverge there).
     """
     return optax.chain(
         scale_by_delta_bar_delta(learning_rate, kappa, phi, theta, min_rate, max_rate),

@@ -123,8 +123,17 @@ Z_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 0.3), np.ones(6), E_MAX])
 HELICOPTER_DBD = dict(learning_rate=2e-6, kappa=2e-7, phi=0.2, theta=0.7, max_rate=1e-4)
 
 
-#: The measured rates as an optimizer value (equal settings share compiled programs).
-HELICOPTER_OPTIMIZER = Optimizer("delta_bar_delta", dict(HELICOPTER_DBD))
+#: Rate factor of the helicopter's MPNC optimizer over :data:`HELICOPTER_DBD` (initial rate
+#: 6e-6): measured over whole flights (``benchmarks/RESULTS.md``, "MPNC search (issue 13,
+#: item 4), session 6"): over 8 network seeds, level 3 at 25/5 and 10 epochs flies 535.2 +- 10.7
+#: against 569.2 +- 10.3 at 2e-6 (paired -34.0 [-36.4, -31.7]) at the same compute, and 581
+#: against 637 under light turbulence (16 flights); one seed of levels accurate / 1 / 4, of 10/2,
+#: and of the 40 and 52.6 ft/s paths is as good or better. 2e-5 and above diverged: the
+#: margin to divergence is ~3x (it was ~10x at 2e-6).
+HELICOPTER_RATE_FACTOR = 3.0
+
+#: The helicopter's MPNC optimizer (equal settings share compiled programs).
+HELICOPTER_OPTIMIZER = Optimizer("delta_bar_delta", dict(HELICOPTER_DBD)).scaled(HELICOPTER_RATE_FACTOR)
 
 
 def helicopter_mpnc(sc: Scenario, **options):
