@@ -267,20 +267,16 @@ def fetch(key: str, owner: int | None, timeout: float | None = None):
 
     c = _client()
     timeout = _TIMEOUT if timeout is None else float(timeout)
-    if owner is None:
-        while True:
-            try:
-                return pickle.loads(c.blocking_key_value_get_bytes(f"mpnc_jax/{key}", _POLL_MS))
-            except Exception as err:  # noqa: BLE001 - DEADLINE_EXCEEDED: not there yet
-                if "DEADLINE_EXCEEDED" not in str(err) and "timed out" not in str(err).lower():
-                    raise ProcessFailure(f"waiting for {key}: {str(err).splitlines()[0]}") from err
-    last, since = _alive_count(c, owner), time.monotonic()
+    what = key if owner is None else f"process {owner} ({key})"
+    last, since = (None if owner is None else _alive_count(c, owner)), time.monotonic()
     while True:
         try:
             return pickle.loads(c.blocking_key_value_get_bytes(f"mpnc_jax/{key}", _POLL_MS))
         except Exception as err:  # noqa: BLE001 - DEADLINE_EXCEEDED: not there yet
             if "DEADLINE_EXCEEDED" not in str(err) and "timed out" not in str(err).lower():
-                raise ProcessFailure(f"waiting for process {owner} ({key}): {str(err).splitlines()[0]}") from err
+                raise ProcessFailure(f"waiting for {what}: {str(err).splitlines()[0]}") from err
+        if owner is None:
+            continue
         now_count = _alive_count(c, owner)
         if now_count != last:
             last, since = now_count, time.monotonic()
