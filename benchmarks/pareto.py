@@ -208,9 +208,7 @@ def setting_optimizer(sc, s: MPNCSetting, horizon: int | None = None):
         base = sc.optimizer
         if base is None or getattr(base, "name", None) != "delta_bar_delta":
             base = default_optimizer(sc.model, sc.weights, s.horizon if horizon is None else horizon)
-        if s.lr is None:
-            return base
-        return base.scaled(float(s.lr) / float(base.hyperparams["learning_rate"]))
+        return base if s.lr is None else base.starting_at(float(s.lr))
     return Optimizer(s.opt, {"learning_rate": 1e-3 if s.lr is None else float(s.lr)})
 
 

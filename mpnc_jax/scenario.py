@@ -232,12 +232,13 @@ def mpnc_controller(sc: Scenario, *, level=None, hidden: int | None = None, hori
     if optimizer is None:
         optimizer = sc.optimizer if sc.optimizer is not None else default_optimizer(sc.model, sc.weights, cfg.horizon)
     if lr is not None:
-        base = getattr(optimizer, "hyperparams", {}).get("learning_rate")
-        if not (isinstance(lr, (int, float)) and np.isfinite(lr) and lr > 0):
-            raise ValueError(f"mpnc_controller: lr must be a positive number, got {lr!r}")
-        if base is None or not float(base) > 0:
-            raise ValueError("mpnc_controller: lr needs an Optimizer with a positive learning_rate")
-        optimizer = optimizer.scaled(float(lr) / float(base))
+        if not isinstance(optimizer, Optimizer):
+            raise ValueError("mpnc_controller: lr needs an Optimizer with a positive learning_rate, "
+                             f"got {type(optimizer).__name__}")
+        try:
+            optimizer = optimizer.starting_at(lr)
+        except ValueError as err:
+            raise ValueError(f"mpnc_controller: {err}") from None
     return MPNCController.create(sc.model, sc.weights, cfg, strategy=strategy_for_level(opts["level"]),
                                  optimizer=optimizer, features=sc.features, z_scale=sc.z_scale,
                                  sdre=sdre_design(sc))

@@ -149,6 +149,18 @@ class Optimizer(pytree.PyTreeNode):
         hp = {k: (v * factor if k in keys else v) for k, v in self.hyperparams.items()}
         return self.replace(hyperparams=hp)
 
+    def starting_at(self, lr: float) -> "Optimizer":
+        """:meth:`scaled` so that the initial ``learning_rate`` is ``lr`` (``ValueError`` when
+        ``lr`` is not a positive number or this optimizer has no positive ``learning_rate``)."""
+        import math
+
+        if not isinstance(lr, (int, float)) or not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a positive number, got {lr!r}")
+        base = self.hyperparams.get("learning_rate")
+        if base is None or not float(base) > 0:
+            raise ValueError(f"lr needs an Optimizer with a positive learning_rate ({self.name} has {base!r})")
+        return self.scaled(float(lr) / float(base))
+
 
 def as_transformation(optimizer: Any) -> optax.GradientTransformation:
     """An :class:`Optimizer` built, or an ``optax.GradientTransformation`` as it is."""
