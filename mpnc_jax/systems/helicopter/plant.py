@@ -106,12 +106,12 @@ def _plant_key(params: HelicopterParams, altitude_ft: float) -> str:
     from pathlib import Path
 
     import mpnc_jax
+    from mpnc_jax.digest import tree_digest
 
     h = hashlib.sha256()
-    for part in (mpnc_jax.__version__, jax.__version__, repr(float(altitude_ft)), repr(jax.tree.structure(params))):
+    for part in (mpnc_jax.__version__, jax.__version__, repr(float(altitude_ft))):
         h.update(part.encode())
-    for leaf in jax.tree.leaves(params):
-        h.update(np.asarray(leaf).tobytes())
+    h.update(tree_digest(params))   # structure (static fields), shapes, dtypes and values
     here = Path(__file__).resolve().parent
     pkg = here.parent.parent
     for f in sorted(here.glob("*.py")) + [pkg / "systems" / "rotations.py", pkg / "linalg" / "solve.py",
