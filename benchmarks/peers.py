@@ -588,8 +588,12 @@ def perturbed_flight(sc, wind: str, flight: int, *, seed: int = 0, uncertainty: 
         raise ValueError(f"system {system.name!r} has no perturbation (no wind levels)")
     pert = system.perturbation(sc, wind, uncertainty)
     key = jnp.asarray(flight_keys(seed, int(flight), int(flight) + 1)[0])
-    truth, s0, info = jax.jit(lambda p, k: p.sample(sc.model, sc.s0, k))(pert, key)
+    truth, s0, info = _sample_flight(pert, sc.model, sc.s0, key)
     return truth, s0, {k: float(v) for k, v in info.items()}
+
+
+#: One compiled sampler for every flight (a jit of a fresh lambda per call traced and compiled it again).
+_sample_flight = jax.jit(lambda pert, model, s0, key: pert.sample(model, s0, key))
 
 
 def sdre_loop_flight(sc, n_steps: int | None = None, *, truth=None, s0=None) -> dict:
