@@ -199,14 +199,18 @@ def default_cache_dir() -> str | None:
 
 def setup_jax(a, status: Status) -> None:
     """float64, and the caches: JAX's persistent compilation cache (every program, however
-    small) in ``CACHE/jax`` and the systems' set-up cache (e.g. trimmed plants) in
-    ``CACHE/plants``. Sets ``a.plant_cache`` (None when off)."""
+    small) in ``CACHE/jax``, the flight programs' executables keyed before tracing in
+    ``CACHE/executables`` (:mod:`mpnc_jax.executables`: a warm run neither traces nor
+    compiles them) and the systems' set-up cache (e.g. trimmed plants) in ``CACHE/plants``.
+    Sets ``a.plant_cache`` (None when off)."""
     import jax
 
     import mpnc_jax
+    from mpnc_jax.compile import use_executable_store
 
     mpnc_jax.enable_x64()
     a.plant_cache = None
+    use_executable_store(None)
     cache = None if a.no_cache else (a.cache_dir or default_cache_dir())
     if cache is None:
         status("compilation cache: off")
@@ -219,6 +223,7 @@ def setup_jax(a, status: Status) -> None:
     jax.config.update("jax_compilation_cache_dir", os.path.join(cache, "jax"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    use_executable_store(os.path.join(cache, "executables"))
     a.plant_cache = os.path.join(cache, "plants")
     status(f"compilation cache: {cache} (--no-cache or MPNC_CACHE_DIR=off to disable)")
 

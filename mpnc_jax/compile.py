@@ -21,7 +21,11 @@ sweep and the sharded Monte-Carlo batch. Library functions keep plain ``jax.jit`
 (``lower(...).compile()``), times the compile on its own and keeps the
 executable per (function, argument structure, shapes), so that a driver runs
 each compiled program exactly once per call and never compiles it twice in a
-process.
+process. With :func:`use_executable_store` (the CLI turns it on), :func:`aot` also keeps
+executables on disk keyed by what determines the trace (:mod:`mpnc_jax.executables`), so
+that a later process loads them without tracing or lowering. That setting is the one
+process-wide value here, like JAX's own ``jax_compilation_cache_dir``: it changes how
+fast a program becomes available, never what it computes.
 """
 from __future__ import annotations
 
@@ -36,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit"]
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit",
+           "use_executable_store"]
 
 _log = logging.getLogger("mpnc_jax")
 
@@ -123,6 +128,7 @@ def _aval_key(leaf) -> tuple:
 
 
 _AOT_CACHE: dict = {}
+_STORE = None   # an executables.ExecutableStore, or None (off)
 _AOT_PENDING: dict = {}   # key -> Event set when the call compiling that key is done
 _AOT_LOCK = threading.Lock()
 
@@ -134,6 +140,18 @@ def _aot_key(jitted, args) -> tuple:
     context = (bool(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision),
                str(jax.config.jax_numpy_rank_promotion), jax.default_backend())
     return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves), context)
+
+
+def use_executable_store(path: str | None):
+    """Keep :func:`aot`'s executables on disk under ``path`` (None: off, the default), so
+    that later processes load them instead of tracing, lowering and compiling again
+    (:mod:`mpnc_jax.executables` says what the key holds and when an entry is ignored).
+    Returns the previous store (an :class:`~mpnc_jax.executables.ExecutableStore` or None)."""
+    global _STORE
+    from mpnc_jax.executables import ExecutableStore
+
+    previous, _STORE = _STORE, (None if path is None else ExecutableStore(path))
+    return previous
 
 
 def clear_cache() -> None:
@@ -158,7 +176,8 @@ def aot(jitted, *args, on_lowered: Callable[[], None] | None = None) -> tuple[An
     structure (``executable(*args)``). Thread-safe; compiles of different programs
     may run concurrently (XLA compiles without the GIL). ``on_lowered``: called
     (no arguments) once the program is traced and lowered, i.e. when this call
-    stops needing the GIL (at once on a cache hit): a driver can then start
+    stops needing the GIL (at once on a cache hit, before loading a stored
+    executable): a driver can then start
     tracing the next program while XLA compiles this one. A call for a key that
     another thread is compiling waits for that compile instead of repeating it (its
     ``compile_seconds`` is the wait; it compiles itself if that compile failed), so a
@@ -185,10 +204,20 @@ def aot(jitted, *args, on_lowered: Callable[[], None] | None = None) -> tuple[An
         waited = True
         pending.wait()
     try:
-        lowered = jitted.lower(*args)
-        if on_lowered is not None and not waited:
-            on_lowered()
-        compiled = lowered.compile()
+        store = _STORE
+        skey = None if store is None else store.key(jitted, args)
+        told = [on_lowered is None or waited]
+
+        def lowered_cb():   # tells the caller once
+            if not told[0]:
+                told[0] = True
+                on_lowered()
+
+        compiled = None if skey is None else store.load(skey, args, before_loading=lowered_cb)
+        if compiled is None:
+            lowered = jitted.lower(*args)
+            lowered_cb()
+            compiled = lowered.compile() if skey is None else store.compile(skey, lowered, args)
         seconds = time.perf_counter() - t0
         with _AOT_LOCK:
             # keep ``jitted`` alive with its executable so that id() cannot be reused

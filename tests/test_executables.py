@@ -1,0 +1,194 @@
+"""The on-disk executable store (mpnc_jax.executables): a later process loads a program
+without tracing it, never a program of other code, and a program that cannot be stored
+safely is compiled as usual.
+
+The cross-process cases run fresh interpreters (a store is only useful across processes,
+and JAX fixes its persistent cache at the first compile); each checks the values against
+the same formula evaluated by numpy in the test, and whether the program was traced (the
+traced function writes a line to stdout while tracing).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpnc_jax import compile as C
+from mpnc_jax import pytree
+from mpnc_jax.executables import ExecutableStore
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+PROGRAM = '''
+import jax, jax.numpy as jnp
+from mpnc_jax import pytree
+
+class Cfg(pytree.PyTreeNode):
+    scale: jax.Array
+    n: int = pytree.field(pytree_node=False)
+
+def program(cfg, A, b):
+    print("TRACED", flush=True)
+    x = jnp.linalg.solve(A, b)          # an unbatched LU: a LAPACK call on CPU
+    for _ in range(cfg.n):
+        x = jnp.tanh(x) * cfg.scale + FORMULA
+    return x
+'''
+
+DRIVER = '''
+import json, sys, os
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+if os.environ.get("JAX_CACHE"):
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+from mpnc_jax import compile as C
+import prog
+if os.environ.get("STORE"):
+    C.use_executable_store(os.environ["STORE"])
+A = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
+b = np.array([1.0, -2.0, 0.5])
+cfg = prog.Cfg(scale=np.float64(0.7), n=3)
+exe, _ = C.aot(jax.jit(prog.program), cfg, A, b)
+print("RESULT " + json.dumps(np.asarray(exe(cfg, A, b)).tolist()))
+'''
+
+
+def _expected(offset: float) -> np.ndarray:
+    A = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
+    x = np.linalg.solve(A, np.array([1.0, -2.0, 0.5]))
+    for _ in range(3):
+        x = np.tanh(x) * 0.7 + offset
+    return x
+
+
+def _write_program(d, formula: str) -> None:
+    (d / "prog.py").write_text(textwrap.dedent(PROGRAM).replace("FORMULA", formula))
+
+
+def _run(d, **env) -> tuple[bool, np.ndarray]:
+    if not (d / "driver.py").exists():   # written once: it is loaded code too (a change is a miss)
+        (d / "driver.py").write_text(DRIVER)
+    e = {**os.environ, "PYTHONPATH": f"{d}{os.pathsep}{ROOT}", **{k: str(v) for k, v in env.items()}}
+    p = subprocess.run([sys.executable, str(d / "driver.py")], capture_output=True, text=True, timeout=300, env=e)
+    assert p.returncode == 0, p.stderr[-3000:]
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("RESULT "))
+    return "TRACED" in p.stdout, np.asarray(json.loads(line[7:]))
+
+
+def test_a_later_process_loads_the_program_untraced_and_never_one_of_changed_code(tmp_path):
+    store = tmp_path / "store"
+    _write_program(tmp_path, "0.25")
+    traced, x = _run(tmp_path, STORE=store)
+    assert traced and np.allclose(x, _expected(0.25), rtol=1e-13, atol=1e-15)
+    assert len(list(store.glob("*.exe"))) == 1
+    # loaded: not traced, the same values (the LAPACK kernel it calls was set up first:
+    # without that, running the loaded program crashed the process)
+    traced, y = _run(tmp_path, STORE=store)
+    assert not traced and np.array_equal(x, y)
+    # the traced code changed: traced anew, the new formula's values
+    _write_program(tmp_path, "0.5")
+    traced, z = _run(tmp_path, STORE=store)
+    assert traced and np.allclose(z, _expected(0.5), rtol=1e-13, atol=1e-15)
+    traced, z2 = _run(tmp_path, STORE=store)
+    assert not traced and np.array_equal(z, z2)
+    # only touched (same program): traced once to compare, then loaded again
+    os.utime(tmp_path / "prog.py", ns=(1, 1))
+    traced, z3 = _run(tmp_path, STORE=store)
+    assert traced and np.array_equal(z, z3)
+    traced, z4 = _run(tmp_path, STORE=store)
+    assert not traced and np.array_equal(z, z4)
+
+
+def test_a_program_already_in_jax_persistent_cache_is_compiled_afresh_for_the_store(tmp_path):
+    # XLA:CPU cannot serialize again an executable it loaded from JAX's cache (running the
+    # copy failed with "Function ... not found"): the store's entry must still run
+    jax_cache, store = tmp_path / "jax", tmp_path / "store"
+    _write_program(tmp_path, "0.25")
+    _run(tmp_path, JAX_CACHE=jax_cache)                      # JAX's cache holds the program
+    assert any(jax_cache.iterdir())
+    _run(tmp_path, JAX_CACHE=jax_cache, STORE=store)
+    traced, x = _run(tmp_path, JAX_CACHE=jax_cache, STORE=store)
+    assert not traced and np.allclose(x, _expected(0.25), rtol=1e-13, atol=1e-15)
+
+
+class _Static(pytree.PyTreeNode):
+    v: jax.Array
+    tag: object = pytree.field(pytree_node=False)
+
+
+def _module_level(cfg, x):
+    return x * cfg.v
+
+
+def test_calls_without_a_stable_key_are_not_stored(tmp_path):
+    s = ExecutableStore(tmp_path)
+    x = jnp.ones(3)
+    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=("a", 1)), x)) is not None
+    assert s.key(jax.jit(lambda x: x), (x,)) is None                       # a lambda
+    k = 2.0
+    assert s.key(jax.jit(lambda x: x * k), (x,)) is None                   # a closure
+    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=object()), x)) is None   # address in repr
+    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=_module_level), x)) is not None  # a named function
+    big = np.arange(5000.0)   # numpy elides it in its repr: keyed by a hash of its bytes
+    k1 = s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=big), x))
+    k2 = s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=big + (big == 2500)), x))
+    assert k1 is not None and k2 is not None and k1 != k2
+    # static values, shapes and dtypes are all in the key
+    keys = {s.key(jax.jit(_module_level), args) for args in [
+        (_Static(jnp.ones(()), tag=("a", 1)), x), (_Static(jnp.ones(()), tag=("a", 2)), x),
+        (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(4)), (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(3, jnp.int32))]}
+    assert len(keys) == 4
+
+
+def _with_callback(x):
+    jax.debug.print("x = {}", x)
+    return x + 1
+
+
+def _plain(x):
+    return jnp.sin(x) * 2
+
+
+def test_programs_with_host_callbacks_are_not_stored_and_bad_entries_are_ignored(tmp_path):
+    prev = C.use_executable_store(str(tmp_path))
+    try:
+        C.clear_cache()
+        x = jnp.arange(3.0)
+        exe, _ = C.aot(jax.jit(_with_callback), x)
+        assert np.array_equal(exe(x), x + 1)
+        assert not list(tmp_path.glob("*.exe"))            # it holds a host callback
+        f = jax.jit(_plain)
+        exe, _ = C.aot(f, x)
+        (entry,) = tmp_path.glob("*.exe")
+        entry.write_bytes(b"not a pickle")                   # a damaged entry: only a miss
+        C.clear_cache()
+        exe, _ = C.aot(f, x)
+        assert np.allclose(exe(x), np.sin(np.arange(3.0)) * 2)
+        assert entry.stat().st_size > 1000                   # written again
+    finally:
+        C.use_executable_store(prev)
+        C.clear_cache()
+
+
+def test_the_cli_main_job_loads_its_flight_programs_from_the_store(tmp_path):
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "mpnc_jax.cli", "fly", "--controller", "sdre", "--quiet",
+           "--cache-dir", str(cache), "--out"]
+    first = subprocess.run(cmd + [str(tmp_path / "a")], capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    stored = {p.name: p.stat().st_mtime_ns for p in (cache / "executables").glob("*.exe")}
+    assert stored
+    second = subprocess.run(cmd + [str(tmp_path / "b")], capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr[-2000:]
+    ra, rb = (json.loads((tmp_path / d / "result.json").read_text()) for d in "ab")
+    assert ra["cost"] == rb["cost"] and ra["rms_position_error"] == rb["rms_position_error"]
+    # loaded, not compiled again: no entry was rewritten
+    assert {p.name: p.stat().st_mtime_ns for p in (cache / "executables").glob("*.exe")} == stored
