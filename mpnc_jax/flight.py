@@ -330,9 +330,11 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     t2 = time.perf_counter()
     bar.close()
     lat = np.asarray(lat)
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    records = _flatten_chunks(stack(recs), spec.n_steps)
-    return FlightResult(records, stack(pinfos), fs, lat, t2 - t1, comp_s)
+    # stacked and flattened on the host (a jnp.stack per leaf compiled ~36 programs), then
+    # put back as JAX arrays: the same values and types as fly_scan's
+    stack = lambda xs: jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *xs)  # noqa: E731
+    records = jax.tree.map(jnp.asarray, _flatten_chunks(stack(recs), spec.n_steps))
+    return FlightResult(records, jax.tree.map(jnp.asarray, stack(pinfos)), fs, lat, t2 - t1, comp_s)
 
 
 def crash_reason(code: int, reasons=None) -> str | None:
