@@ -17,7 +17,8 @@ what determines the trace, known before tracing, and keeps it serialized
 * every leaf's shape, dtype and weak type; JAX's trace-time settings (x64, matmul
   precision, type promotion, PRNG implementation); the program's compiler options and
   ``XLA_FLAGS``;
-* jax and jaxlib versions, the backend's platform and version, device kind and count.
+* jax and jaxlib versions, the backend's platform and version, device kind and count, and
+  the host CPU's model and feature flags (XLA:CPU compiles for the host's features).
 
 The code that traced a program is checked too: an entry lists every Python file loaded
 in the process that saved it (path, size, modification time), and it is used only if
@@ -129,6 +130,19 @@ def _leaf(leaf) -> str:
     return f"{type(leaf).__name__}"
 
 
+@functools.lru_cache(maxsize=None)
+def _host_cpu() -> str:
+    """The host CPU's model and feature flags (XLA:CPU compiles for the host's features: an
+    executable compiled on another CPU may use instructions this one lacks)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            lines = [ln for ln in fh if ln.startswith(("model name", "flags", "Features", "CPU part"))]
+        info = "".join(sorted(set(lines)))
+    except OSError:
+        info = ""
+    return hashlib.sha256(f"{platform.processor()} {platform.machine()} {info}".encode()).hexdigest()
+
+
 def _environment() -> list[str]:
     import jaxlib
 
@@ -136,7 +150,7 @@ def _environment() -> list[str]:
     cfg = [f"{n}={getattr(jax.config, n, None)!r}" for n in _CONFIG_NAMES]
     return cfg + [f"jax {jax.__version__} jaxlib {jaxlib.__version__}", f"python {sys.version}",
                   f"{dev.platform} {getattr(dev.client, 'platform_version', '')} {dev.device_kind}",
-                  f"devices {jax.device_count()} processes {jax.process_count()}", platform.machine(),
+                  f"devices {jax.device_count()} processes {jax.process_count()}", f"cpu {_host_cpu()}",
                   f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')}"]
 
 
