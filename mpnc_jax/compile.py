@@ -143,9 +143,11 @@ def _aot_key(jitted, args) -> tuple:
 
 
 def use_executable_store(path: str | None):
-    """Keep :func:`aot`'s executables on disk under ``path`` (None: off, the default), so
-    that later processes load them instead of tracing, lowering and compiling again
-    (:mod:`mpnc_jax.executables` says what the key holds and when an entry is ignored).
+    """Keep :func:`aot`'s executables of :func:`jit` programs on disk under ``path`` (None:
+    off, the default), so that later processes load them instead of tracing, lowering and
+    compiling again (:mod:`mpnc_jax.executables` says what the key holds, when an entry is
+    ignored, and what it cannot see: state a traced function reads beyond its arguments
+    and its source files, such as module globals changed at run time).
     Returns the previous store (an :class:`~mpnc_jax.executables.ExecutableStore` or None)."""
     global _STORE
     from mpnc_jax.executables import ExecutableStore

@@ -7,24 +7,34 @@ of tracing and ~0.3 s of lowering on a 2-core CPU). This store keys an executabl
 what determines the trace, known before tracing, and keeps it serialized
 (``jax.experimental.serialize_executable``):
 
-* the traced function, by module and qualified name (closures and lambdas are never
-  stored: what they capture is not in the key);
+* the traced function: an :func:`mpnc_jax.compile.jit` program of a module-level
+  function defined in a file, by module, qualified name and file (closures, lambdas,
+  bound methods, transformed functions and plain ``jax.jit`` objects are never stored:
+  what they capture, or their jit options, are not in the key);
 * the arguments' pytree structure: every node's module-qualified type and its static
-  data, spelled out (containers item by item, module-level functions by name, arrays by
-  a hash of their bytes, anything else by its ``repr``; a repr holding a memory address,
-  ``" at 0x"``, or elided items, ``"..."``, is not a stable key: such a call is not
-  stored);
-* every leaf's shape, dtype and weak type; JAX's trace-time settings (x64, matmul
-  precision, type promotion, PRNG implementation); the program's compiler options and
-  ``XLA_FLAGS``;
+  data, spelled out (containers item by item, module-level functions by name and file,
+  arrays by a hash of their bytes, anything else by its ``repr``; a repr holding a memory
+  address, ``" at 0x"``, or elided items, ``"..."``, is not a stable key: such a call is
+  not stored, nor one whose node types come from code without a file);
+* every leaf's shape, dtype and weak type; every setting JAX keys its own traces on
+  (``jax._src.config.trace_context``: x64, matmul precision, type promotion, PRNG
+  implementation and seed offset, ...); the program's compiler options and jit arguments
+  (JAX's record of them: donation, shardings) and ``XLA_FLAGS``;
 * jax and jaxlib versions, the backend's platform and version, device kind and count, and
   the host CPU's model and feature flags (XLA:CPU compiles for the host's features).
 
-The code that traced a program is checked too: an entry lists every Python file loaded
-in the process that saved it (path, size, modification time), and it is used only if
-none of them changed. A stale, unreadable or mismatching entry is ignored (logged at
-INFO on the ``mpnc_jax`` logger) and the program is traced and compiled as usual, so a
-store costs at most a recompilation, never a result of other code.
+The code that traced a program is checked too: an entry lists every Python module loaded
+in the process that saved it (name, file, size, modification time), and it is used only if
+none of those files changed and every one of those modules that is loaded now comes from
+the same file (another checkout or script under the same module names is a miss). What the
+key cannot see is state the traced code reads at run time beyond its arguments and its
+files: a module global changed after import, a value read from an environment variable or
+a data file at import, a class attribute set at run time. The store is for drivers whose
+programs depend only on their arguments and code, as the CLI's flight programs do; keep it
+off for code that traces such state. A stale, unreadable or damaged entry (each carries a
+digest of its executable's bytes) is ignored (logged at INFO on the ``mpnc_jax`` logger)
+and the program is traced and compiled as usual: within those limits a store costs at most
+a recompilation, never a result of other code.
 
 Only programs of one process on one CPU device are stored (multi-process and
 multi-device executables carry device assignments; other backends were never tested with
@@ -33,8 +43,7 @@ or side effects (those hold pointers into the process that compiled them). Befor
 loads an executable, the store initializes jaxlib's LAPACK kernels, which a process
 otherwise sets up only while lowering a program that calls them (a loaded executable
 calling an uninitialized kernel crashes the process; measured on jaxlib 0.10.2 and
-0.12.1). Off unless turned on: the ``mpnc`` CLI turns it
-on in its cache directory (``CACHE/executables``; ``--no-cache`` turns it off);
+0.12.1). Off unless turned on: the ``mpnc`` CLI turns it on in its cache directory (``CACHE/executables``; ``--no-cache`` turns it off);
 library users call :func:`mpnc_jax.compile.use_executable_store`. Entries are pickles,
 loaded only from the user's own cache directory (the same trust as JAX's own cache):
 never point it at a directory others can write. Nothing evicts entries (a few MB per
@@ -50,6 +59,7 @@ import os
 import pickle
 import platform
 import sys
+import tempfile
 import threading
 import types
 from typing import Mapping
@@ -61,20 +71,39 @@ __all__ = ["ExecutableStore"]
 
 _log = logging.getLogger("mpnc_jax")
 
-#: Trace-time settings a program depends on besides its arguments.
+#: Trace-time settings a program depends on besides its arguments, where JAX does not
+#: list its own (``jax._src.config.trace_context``, read first).
 _CONFIG_NAMES = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
                  "jax_numpy_dtype_promotion", "jax_default_prng_impl", "jax_threefry_partitionable",
-                 "jax_enable_custom_prng")
-_FORMAT = 1
+                 "jax_enable_custom_prng", "jax_random_seed_offset", "jax_softmax_custom_jvp")
+_FORMAT = 2
 
 
-def _function_name(fn) -> str | None:
-    """``module:qualname`` of the function a jit wraps; None for a closure or lambda."""
-    inner = getattr(fn, "_fun", None) or getattr(fn, "__wrapped__", None) or fn
-    mod, qual = getattr(inner, "__module__", None), getattr(inner, "__qualname__", None)
-    if not mod or not qual or "<" in qual:
+def _has_file(module_name: str) -> bool:
+    """Whether a module's code is a file the entry can list (builtins count as stable)."""
+    if module_name == "builtins":
+        return True
+    f = getattr(sys.modules.get(module_name), "__file__", None)
+    return isinstance(f, str) and os.path.exists(f)
+
+
+def _plain_function(fn) -> bool:
+    """A module-level Python function defined in a file: no closure, no bound ``self``."""
+    return (isinstance(fn, types.FunctionType) and not fn.__closure__ and "<" not in fn.__qualname__
+            and _has_file(fn.__module__))
+
+
+def _function_name(jitted) -> str | None:
+    """``module:qualname@file`` of the function an :func:`mpnc_jax.compile.jit` program wraps;
+    None for anything else (a plain ``jax.jit``, whose options the store cannot read; a
+    closure, lambda, bound method or transformed function, whose captured values are not in
+    the key)."""
+    from mpnc_jax.compile import _Jit
+
+    if not isinstance(jitted, _Jit) or not _plain_function(jitted._fun):
         return None
-    return f"{mod}:{qual}"
+    fn = jitted._fun
+    return f"{fn.__module__}:{fn.__qualname__}@{fn.__code__.co_filename}"
 
 
 def _stable(obj) -> str | None:
@@ -94,11 +123,13 @@ def _stable(obj) -> str | None:
         return "dict(" + ", ".join(sorted(f"{k}: {v}" for k, v in items)) + ")"
     if isinstance(obj, functools.partial):
         return _stable(("partial", obj.func, obj.args, obj.keywords))
-    if isinstance(obj, (types.FunctionType, types.BuiltinFunctionType)):
-        mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", "<")
-        if not mod or "<" in qual or getattr(obj, "__closure__", None):
+    if isinstance(obj, types.FunctionType):
+        if not _plain_function(obj):
             return None
-        return f"function {mod}:{qual}"
+        return f"function {obj.__module__}:{obj.__qualname__}@{obj.__code__.co_filename}"
+    if isinstance(obj, types.BuiltinFunctionType):
+        mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", "<")
+        return None if (not mod or "<" in qual or getattr(obj, "__self__", None) is not None) else f"builtin {mod}:{qual}"
     if isinstance(obj, np.ndarray):
         a = np.ascontiguousarray(obj)
         return f"ndarray{a.shape}{a.dtype}:{hashlib.sha256(a.tobytes()).hexdigest()}"
@@ -114,7 +145,7 @@ def _structure(treedef, out: list) -> bool:
         return True
     typ, aux = data
     aux_text = _stable(aux)
-    if aux_text is None:
+    if aux_text is None or not _has_file(typ.__module__):
         return False
     out.append(f"{typ.__module__}.{typ.__qualname__}[{aux_text}](")
     for child in treedef.children():
@@ -148,34 +179,46 @@ def _environment() -> list[str]:
 
     dev = jax.devices()[0]
     cfg = [f"{n}={getattr(jax.config, n, None)!r}" for n in _CONFIG_NAMES]
+    try:   # every setting JAX itself keys its traces on (thread-local values included)
+        from jax._src import config as jax_config
+
+        cfg += [r for r in map(repr, jax_config.trace_context()) if " at 0x" not in r]
+    except Exception:  # noqa: BLE001 - a JAX without it: the fixed list above
+        pass
     return cfg + [f"jax {jax.__version__} jaxlib {jaxlib.__version__}", f"python {sys.version}",
                   f"{dev.platform} {getattr(dev.client, 'platform_version', '')} {dev.device_kind}",
                   f"devices {jax.device_count()} processes {jax.process_count()}", f"cpu {_host_cpu()}",
                   f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')}"]
 
 
-def _loaded_sources() -> dict[str, tuple[int, int]]:
-    """(size, mtime in ns) of every loaded module's file: the code that may have traced."""
+def _loaded_sources() -> dict[str, tuple[str, int, int]]:
+    """``{module name: (file, size, mtime in ns)}`` of every loaded module with a file: the
+    code that may have traced."""
     out = {}
-    for mod in list(sys.modules.values()):
+    for name, mod in list(sys.modules.items()):
         f = getattr(mod, "__file__", None)
-        if isinstance(f, str) and f not in out:
+        if isinstance(f, str):
             try:
                 st = os.stat(f)
             except OSError:
                 continue
-            out[f] = (st.st_size, st.st_mtime_ns)
+            out[name] = (f, st.st_size, st.st_mtime_ns)
     return out
 
 
-def _unchanged(sources: Mapping[str, tuple[int, int]]) -> str | None:
-    """None when every file is as recorded, else the first changed one."""
-    for f, rec in sources.items():
+def _unchanged(sources: Mapping[str, tuple[str, int, int]]) -> str | None:
+    """None when every recorded file is as recorded and every recorded module that is
+    loaded now comes from the same file, else the first difference."""
+    for name, (f, size, mtime) in sources.items():
+        mod = sys.modules.get(name)
+        now = getattr(mod, "__file__", None) if mod is not None else f
+        if now != f:
+            return f"{name} is loaded from {now}, not {f}"
         try:
             st = os.stat(f)
         except OSError:
             return f
-        if (st.st_size, st.st_mtime_ns) != tuple(rec):
+        if (st.st_size, st.st_mtime_ns) != (size, mtime):
             return f
     return None
 
@@ -223,6 +266,23 @@ def _initialize_cpu_kernels() -> None:
     _KERNELS_READY.append(True)
 
 
+def _program_digest(lowered) -> str | None:
+    """SHA-256 of what a lowered program computes: its text, its input and output trees
+    (static values of the results are not in the text) and its hoisted constants (JAX 0.12
+    passes large closed-over arrays as arguments, not in the text); None when the constants
+    cannot be read (then no stored executable is reused by this digest)."""
+    consts = getattr(getattr(lowered, "_lowering", None), "const_args", None)
+    if consts is None:
+        return None
+    h = hashlib.sha256(lowered.as_text().encode())
+    h.update(f"{lowered.in_tree}\n{lowered.out_tree}".encode())
+    for c in consts:
+        a = np.ascontiguousarray(np.asarray(c))
+        h.update(f"{a.shape}{a.dtype}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 class ExecutableStore:
     """Serialized executables under ``path``, keyed by what determines the trace (module docs)."""
 
@@ -232,8 +292,16 @@ class ExecutableStore:
     def key(self, jitted, args: tuple) -> str | None:
         """The entry's file name for ``jitted(*args)``, or None when the call cannot be stored.
 
-        ``jitted``: a ``jax.jit`` function or a :func:`mpnc_jax.compile.jit` one (whose
-        requested compiler options and jit arguments are part of the key)."""
+        ``jitted``: an :func:`mpnc_jax.compile.jit` program of a module-level function (its
+        requested compiler options, jit arguments and JAX's own record of them are part of
+        the key); anything else is never stored."""
+        try:
+            return self._key(jitted, args)
+        except Exception as err:  # noqa: BLE001 - e.g. a static value whose repr raises: not stored
+            _log.info("mpnc_jax: no executable-store key for %s (%s)", getattr(jitted, "__name__", jitted), err)
+            return None
+
+    def _key(self, jitted, args: tuple) -> str | None:
         name = _function_name(jitted)
         if name is None or jax.process_count() > 1 or jax.device_count() > 1 or jax.default_backend() != "cpu":
             return None
@@ -244,9 +312,10 @@ class ExecutableStore:
         if not _structure(treedef, parts):
             return None
         parts += [_leaf(leaf) for leaf in leaves]
-        options = sorted((getattr(jitted, "_options", None) or {}).items())
-        jit_kwargs = sorted((getattr(jitted, "_kwargs", None) or {}).items())
-        text = f"options={options!r} jit={jit_kwargs!r}"
+        options = sorted((jitted._options or {}).items())
+        jit_kwargs = sorted((jitted._kwargs or {}).items())
+        info = getattr(jitted.jitted, "_jit_info", None)   # donation, shardings, accepted options...
+        text = f"options={options!r} jit={jit_kwargs!r} info={info!r}"
         if " at 0x" in text:
             return None
         parts += [text] + _environment()
@@ -257,10 +326,12 @@ class ExecutableStore:
         path = os.path.join(self.path, key)
         try:
             with open(path, "rb") as fh:
-                entry = pickle.load(fh)
-            if entry[0] != _FORMAT:
-                raise ValueError(f"format {entry[0]!r}, expected {_FORMAT}")
-            return entry[1:]
+                fmt, sources, program, digest, blob, in_tree, out_tree = pickle.load(fh)
+            if fmt != _FORMAT:
+                raise ValueError(f"format {fmt!r}, expected {_FORMAT}")
+            if hashlib.sha256(blob).hexdigest() != digest:
+                raise ValueError("the executable's bytes do not match their digest (a damaged entry)")
+            return sources, program, blob, in_tree, out_tree
         except FileNotFoundError:
             return None
         except Exception as err:  # noqa: BLE001 - any unreadable entry is only a miss
@@ -270,11 +341,11 @@ class ExecutableStore:
     def _deserialize(self, key: str, entry, args: tuple):
         from jax.experimental import serialize_executable
 
-        _sources, _program, blob, in_tree, out_tree = entry
-        if in_tree != jax.tree.structure((tuple(args), {})):
-            _log.info("mpnc_jax: stored executable %s was compiled for other arguments", key)
-            return None
         try:
+            _sources, _program, blob, in_tree, out_tree = entry
+            if in_tree != jax.tree.structure((tuple(args), {})):
+                _log.info("mpnc_jax: stored executable %s was compiled for other arguments", key)
+                return None
             _initialize_cpu_kernels()
             return serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
         except Exception as err:  # noqa: BLE001
@@ -300,20 +371,21 @@ class ExecutableStore:
     def compile(self, key: str, lowered, args: tuple):
         """Compile ``lowered`` (``jitted.lower(*args)``) and store the executable under ``key``.
 
-        When the entry under ``key`` holds this very program (same lowered text: only an
-        unrelated file changed), its executable is loaded and the entry's file list renewed
-        instead. A new program is compiled by XLA itself, not loaded from JAX's persistent
-        cache: XLA:CPU cannot serialize again an executable it deserialized (running one
-        fails with "Function ... not found"; jaxlib 0.10.2). So the compile requests an
-        option that XLA:CPU ignores and that keys it apart in JAX's cache (a GPU autotune
-        level; not requested when the running XLA rejects it), and JAX does not write it
-        there (this thread's ``jax_persistent_cache_min_compile_time_secs`` is infinite
-        while it compiles): the store holds it instead. An executable that came from JAX's
-        cache nonetheless is used but not stored.
+        When the entry under ``key`` holds this very program (the same lowered text, input
+        and output trees and hoisted constants: only an unrelated file changed), its
+        executable is loaded and the entry's file list renewed instead. A new program is
+        compiled by XLA itself, not loaded from JAX's persistent cache: XLA:CPU cannot
+        serialize again an executable it deserialized (running one fails with "Function
+        ... not found"; jaxlib 0.10.2). So the compile requests an option that XLA:CPU
+        ignores and that keys it apart in JAX's cache (a GPU autotune level; not requested
+        when the running XLA rejects it), and JAX does not write it there (this thread's
+        ``jax_persistent_cache_min_compile_time_secs`` is infinite while it compiles): the
+        store holds it instead. An executable that came from JAX's cache nonetheless is
+        used but not stored.
         """
-        program = hashlib.sha256(lowered.as_text().encode()).hexdigest()
+        program = _program_digest(lowered)
         entry = self._read(key)
-        if entry is not None and entry[1] == program:
+        if program is not None and entry is not None and entry[1] == program:
             compiled = self._deserialize(key, entry, args)
             if compiled is not None:
                 self._write(key, program, entry[2:])
@@ -330,10 +402,10 @@ class ExecutableStore:
             self.save(key, compiled, program)
         return compiled
 
-    def save(self, key: str, compiled, program: str = "") -> None:
-        """Store ``compiled`` under ``key`` (``program``: the lowered text's digest); a
-        program that cannot be serialized, or a directory that cannot be written, is
-        skipped (logged at INFO)."""
+    def save(self, key: str, compiled, program: str | None = None) -> None:
+        """Store ``compiled`` under ``key`` (``program``: :func:`_program_digest` of its
+        lowering, None when unknown); a program that cannot be serialized, or a directory
+        that cannot be written, is skipped (logged at INFO)."""
         from jax.experimental import serialize_executable
 
         try:
@@ -348,18 +420,22 @@ class ExecutableStore:
             return
         self._write(key, program, serialized)
 
-    def _write(self, key: str, program: str, serialized) -> None:
+    def _write(self, key: str, program: str | None, serialized) -> None:
         path = os.path.join(self.path, key)
-        tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+        tmp = None
         try:
-            entry = pickle.dumps((_FORMAT, _loaded_sources(), program, *serialized))
+            blob, in_tree, out_tree = serialized
+            entry = pickle.dumps((_FORMAT, _loaded_sources(), program, hashlib.sha256(blob).hexdigest(),
+                                  blob, in_tree, out_tree))
             os.makedirs(self.path, exist_ok=True)
-            with open(tmp, "wb") as fh:
+            fd, tmp = tempfile.mkstemp(prefix=f"{key}.", suffix=".tmp", dir=self.path)
+            with os.fdopen(fd, "wb") as fh:
                 fh.write(entry)
             os.replace(tmp, path)
         except Exception as err:  # noqa: BLE001
             _log.info("mpnc_jax: not storing executable %s (%s)", path, err)
-            try:
-                os.remove(tmp)
-            except OSError:
-                pass
+            if tmp is not None:
+                try:
+                    os.remove(tmp)
+                except OSError:
+                    pass

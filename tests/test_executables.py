@@ -27,8 +27,10 @@ from mpnc_jax.executables import ExecutableStore
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 PROGRAM = '''
-import jax, jax.numpy as jnp
+import jax, jax.numpy as jnp, numpy as np
 from mpnc_jax import pytree
+
+TABLE = np.arange(300.0) * TABLE_SCALE    # a closed-over constant (JAX 0.12 hoists it out of the text)
 
 class Cfg(pytree.PyTreeNode):
     scale: jax.Array
@@ -39,7 +41,7 @@ def program(cfg, A, b):
     x = jnp.linalg.solve(A, b)          # an unbatched LU: a LAPACK call on CPU
     for _ in range(cfg.n):
         x = jnp.tanh(x) * cfg.scale + FORMULA
-    return x
+    return x + jnp.asarray(TABLE)[:3]
 '''
 
 DRIVER = '''
@@ -56,27 +58,29 @@ if os.environ.get("STORE"):
 A = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
 b = np.array([1.0, -2.0, 0.5])
 cfg = prog.Cfg(scale=np.float64(0.7), n=3)
-exe, _ = C.aot(jax.jit(prog.program), cfg, A, b)
+exe, _ = C.aot(C.jit(prog.program), cfg, A, b)
 print("RESULT " + json.dumps(np.asarray(exe(cfg, A, b)).tolist()))
 '''
 
 
-def _expected(offset: float) -> np.ndarray:
+def _expected(offset: float, table_scale: float = 1.0) -> np.ndarray:
     A = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]])
     x = np.linalg.solve(A, np.array([1.0, -2.0, 0.5]))
     for _ in range(3):
         x = np.tanh(x) * 0.7 + offset
-    return x
+    return x + np.arange(3.0) * table_scale
 
 
-def _write_program(d, formula: str) -> None:
-    (d / "prog.py").write_text(textwrap.dedent(PROGRAM).replace("FORMULA", formula))
+def _write_program(d, formula: str, table_scale: str = "1.0") -> None:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "prog.py").write_text(textwrap.dedent(PROGRAM).replace("FORMULA", formula).replace("TABLE_SCALE", table_scale))
 
 
-def _run(d, **env) -> tuple[bool, np.ndarray]:
+def _run(d, prog_dir=None, **env) -> tuple[bool, np.ndarray]:
+    """Run the driver in ``d`` with ``prog.py`` from ``prog_dir`` (default ``d``)."""
     if not (d / "driver.py").exists():   # written once: it is loaded code too (a change is a miss)
         (d / "driver.py").write_text(DRIVER)
-    e = {**os.environ, "PYTHONPATH": f"{d}{os.pathsep}{ROOT}", **{k: str(v) for k, v in env.items()}}
+    e = {**os.environ, "PYTHONPATH": f"{prog_dir or d}{os.pathsep}{ROOT}", **{k: str(v) for k, v in env.items()}}
     p = subprocess.run([sys.executable, str(d / "driver.py")], capture_output=True, text=True, timeout=300, env=e)
     assert p.returncode == 0, p.stderr[-3000:]
     line = next(ln for ln in p.stdout.splitlines() if ln.startswith("RESULT "))
@@ -105,6 +109,22 @@ def test_a_later_process_loads_the_program_untraced_and_never_one_of_changed_cod
     assert traced and np.array_equal(z, z3)
     traced, z4 = _run(tmp_path, STORE=store)
     assert not traced and np.array_equal(z, z4)
+    # only a closed-over constant changed (on JAX 0.12 it is not in the lowered text): the
+    # new values, not the stored program's
+    _write_program(tmp_path, "0.5", table_scale="3.0")
+    traced, w = _run(tmp_path, STORE=store)
+    assert traced and np.allclose(w, _expected(0.5, 3.0), rtol=1e-13, atol=1e-15)
+
+
+def test_a_module_of_the_same_name_from_another_file_is_not_served_the_stored_program(tmp_path):
+    # two checkouts (or scripts) with a module "prog" of different code, one store
+    store = tmp_path / "store"
+    _write_program(tmp_path / "a", "0.25")
+    _write_program(tmp_path / "b", "0.75")
+    traced, x = _run(tmp_path, prog_dir=tmp_path / "a", STORE=store)
+    assert traced and np.allclose(x, _expected(0.25), rtol=1e-13, atol=1e-15)
+    traced, y = _run(tmp_path, prog_dir=tmp_path / "b", STORE=store)
+    assert traced and np.allclose(y, _expected(0.75), rtol=1e-13, atol=1e-15)
 
 
 def test_a_program_already_in_jax_persistent_cache_is_compiled_afresh_for_the_store(tmp_path):
@@ -128,24 +148,49 @@ def _module_level(cfg, x):
     return x * cfg.v
 
 
+class _Stepper:
+    def __init__(self, k):
+        self.k = k
+
+    def step(self, x):
+        return x * self.k
+
+
 def test_calls_without_a_stable_key_are_not_stored(tmp_path):
     s = ExecutableStore(tmp_path)
     x = jnp.ones(3)
-    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=("a", 1)), x)) is not None
-    assert s.key(jax.jit(lambda x: x), (x,)) is None                       # a lambda
+    ok = lambda tag: (_Static(jnp.ones(()), tag=tag), x)  # noqa: E731
+    assert s.key(C.jit(_module_level), ok(("a", 1))) is not None
+    assert s.key(jax.jit(_module_level), ok(("a", 1))) is None             # a plain jax.jit: options unknown
+    assert s.key(C.jit(lambda x: x), (x,)) is None                         # a lambda
     k = 2.0
-    assert s.key(jax.jit(lambda x: x * k), (x,)) is None                   # a closure
-    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=object()), x)) is None   # address in repr
-    assert s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=_module_level), x)) is not None  # a named function
+    assert s.key(C.jit(lambda x: x * k), (x,)) is None                     # a closure
+    assert s.key(C.jit(_Stepper(2.0).step), (x,)) is None                  # a bound method: self not in the key
+    assert s.key(C.jit(jax.grad(_plain_sum)), (x,)) is None                # a transformed function
+    assert s.key(C.jit(_module_level), ok(object())) is None               # an address in a repr
+    assert s.key(C.jit(_module_level), ok(_module_level)) is not None      # a named function
+    assert s.key(C.jit(_module_level), ok(jax.grad(_plain_sum))) is None   # a function with a closure
     big = np.arange(5000.0)   # numpy elides it in its repr: keyed by a hash of its bytes
-    k1 = s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=big), x))
-    k2 = s.key(jax.jit(_module_level), (_Static(jnp.ones(()), tag=big + (big == 2500)), x))
+    k1 = s.key(C.jit(_module_level), ok(big))
+    k2 = s.key(C.jit(_module_level), ok(big + (big == 2500)))
     assert k1 is not None and k2 is not None and k1 != k2
-    # static values, shapes and dtypes are all in the key
-    keys = {s.key(jax.jit(_module_level), args) for args in [
-        (_Static(jnp.ones(()), tag=("a", 1)), x), (_Static(jnp.ones(()), tag=("a", 2)), x),
-        (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(4)), (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(3, jnp.int32))]}
-    assert len(keys) == 4
+    # static values, shapes, dtypes, jit arguments and JAX settings are all in the key
+    keys = {s.key(C.jit(_module_level), args) for args in [
+        ok(("a", 1)), ok(("a", 2)), (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(4)),
+        (_Static(jnp.ones(()), tag=("a", 1)), jnp.ones(3, jnp.int32))]}
+    keys.add(s.key(C.jit(_module_level, donate_argnums=1), ok(("a", 1))))
+    with jax.default_matmul_precision("highest"):
+        keys.add(s.key(C.jit(_module_level), ok(("a", 1))))
+    assert len(keys) == 6 and None not in keys
+
+    class Bad:
+        def __repr__(self):
+            raise RuntimeError("no repr today")
+    assert s.key(C.jit(_module_level), ok(Bad())) is None                  # not stored, no error
+
+
+def _plain_sum(x):
+    return jnp.sum(x)
 
 
 def _with_callback(x):
@@ -162,17 +207,25 @@ def test_programs_with_host_callbacks_are_not_stored_and_bad_entries_are_ignored
     try:
         C.clear_cache()
         x = jnp.arange(3.0)
-        exe, _ = C.aot(jax.jit(_with_callback), x)
+        exe, _ = C.aot(C.jit(_with_callback), x)
         assert np.array_equal(exe(x), x + 1)
         assert not list(tmp_path.glob("*.exe"))            # it holds a host callback
-        f = jax.jit(_plain)
+        f = C.jit(_plain)
         exe, _ = C.aot(f, x)
         (entry,) = tmp_path.glob("*.exe")
+        good = entry.read_bytes()
         entry.write_bytes(b"not a pickle")                   # a damaged entry: only a miss
         C.clear_cache()
         exe, _ = C.aot(f, x)
         assert np.allclose(exe(x), np.sin(np.arange(3.0)) * 2)
         assert entry.stat().st_size > 1000                   # written again
+        # a flipped byte inside the executable: caught by the entry's digest, compiled anew
+        damaged = bytearray(good)
+        damaged[len(damaged) // 2] ^= 0xFF
+        entry.write_bytes(bytes(damaged))
+        C.clear_cache()
+        exe, _ = C.aot(f, x)
+        assert np.allclose(exe(x), np.sin(np.arange(3.0)) * 2)
     finally:
         C.use_executable_store(prev)
         C.clear_cache()
