@@ -25,7 +25,9 @@ process. With :func:`use_executable_store` (the CLI turns it on), :func:`aot` al
 executables on disk keyed by what determines the trace (:mod:`mpnc_jax.executables`), so
 that a later process loads them without tracing or lowering. That setting is the one
 process-wide value here, like JAX's own ``jax_compilation_cache_dir``: it changes how
-fast a program becomes available, never what it computes.
+fast a program becomes available, not what it computes, within the limits
+:mod:`mpnc_jax.executables` states (state a traced function reads beyond its arguments and
+source files is not in the key).
 """
 from __future__ import annotations
 

@@ -67,12 +67,16 @@ from typing import Mapping
 import jax
 import numpy as np
 
+from mpnc_jax.digest import tree_digest
+
 __all__ = ["ExecutableStore"]
 
 _log = logging.getLogger("mpnc_jax")
 
-#: Trace-time settings a program depends on besides its arguments, where JAX does not
-#: list its own (``jax._src.config.trace_context``, read first).
+#: Trace-time settings a program depends on besides its arguments, keyed by name next to
+#: JAX's own trace context (``jax._src.config.trace_context``), which lacks some of them
+#: (checked: the PRNG implementation and custom-PRNG flag on jax 0.10.2 and 0.12.1, the
+#: softmax custom JVP on 0.12.1).
 _CONFIG_NAMES = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
                  "jax_numpy_dtype_promotion", "jax_default_prng_impl", "jax_threefry_partitionable",
                  "jax_enable_custom_prng", "jax_random_seed_offset", "jax_softmax_custom_jvp")
@@ -93,6 +97,11 @@ def _plain_function(fn) -> bool:
             and _has_file(fn.__module__))
 
 
+def _function_text(fn) -> str | None:
+    """``module:qualname@file`` of a plain module-level function (:func:`_plain_function`), else None."""
+    return f"{fn.__module__}:{fn.__qualname__}@{fn.__code__.co_filename}" if _plain_function(fn) else None
+
+
 def _function_name(jitted) -> str | None:
     """``module:qualname@file`` of the function an :func:`mpnc_jax.compile.jit` program wraps;
     None for anything else (a plain ``jax.jit``, whose options the store cannot read; a
@@ -100,10 +109,7 @@ def _function_name(jitted) -> str | None:
     the key)."""
     from mpnc_jax.compile import _Jit
 
-    if not isinstance(jitted, _Jit) or not _plain_function(jitted._fun):
-        return None
-    fn = jitted._fun
-    return f"{fn.__module__}:{fn.__qualname__}@{fn.__code__.co_filename}"
+    return _function_text(jitted._fun) if isinstance(jitted, _Jit) else None
 
 
 def _stable(obj) -> str | None:
@@ -124,15 +130,13 @@ def _stable(obj) -> str | None:
     if isinstance(obj, functools.partial):
         return _stable(("partial", obj.func, obj.args, obj.keywords))
     if isinstance(obj, types.FunctionType):
-        if not _plain_function(obj):
-            return None
-        return f"function {obj.__module__}:{obj.__qualname__}@{obj.__code__.co_filename}"
+        text = _function_text(obj)
+        return None if text is None else f"function {text}"
     if isinstance(obj, types.BuiltinFunctionType):
         mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", "<")
         return None if (not mod or "<" in qual or getattr(obj, "__self__", None) is not None) else f"builtin {mod}:{qual}"
     if isinstance(obj, np.ndarray):
-        a = np.ascontiguousarray(obj)
-        return f"ndarray{a.shape}{a.dtype}:{hashlib.sha256(a.tobytes()).hexdigest()}"
+        return f"ndarray:{tree_digest(obj).hex()}"
     text = repr(obj)
     return None if (" at 0x" in text or "..." in text) else f"{type(obj).__module__}.{type(obj).__qualname__}:{text}"
 
@@ -276,10 +280,7 @@ def _program_digest(lowered) -> str | None:
         return None
     h = hashlib.sha256(lowered.as_text().encode())
     h.update(f"{lowered.in_tree}\n{lowered.out_tree}".encode())
-    for c in consts:
-        a = np.ascontiguousarray(np.asarray(c))
-        h.update(f"{a.shape}{a.dtype}".encode())
-        h.update(a.tobytes())
+    h.update(tree_digest([np.asarray(c) for c in consts]))
     return h.hexdigest()
 
 
