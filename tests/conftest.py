@@ -4,13 +4,29 @@ The CLI's persistent compilation cache is off for the whole session (``MPNC_CACH
 inherited by CLI subprocesses): an in-process ``cli.main`` would otherwise point JAX's
 process-wide cache at a directory for every later test, and CLI processes would write
 into the user's cache. Tests of the cache pass ``--cache-dir`` explicitly.
-"""
-import os
 
-import jax
-import pytest
+Instead, one JAX persistent compilation cache in a fresh temporary directory serves the
+whole session (``JAX_COMPILATION_CACHE_DIR``, inherited by every subprocess: CLI runs,
+notebooks, multi-process jobs; programs that compile in under 0.1 s are not kept): the
+test modules and subprocesses compile many of the same programs (the helicopter trim, its
+flight programs), each from scratch before (measured on five CLI/flight/notebook files:
+253 s -> 214 s). Every session starts with an empty cache, so no result depends on an
+earlier run; a ``JAX_COMPILATION_CACHE_DIR`` already set is used as it is.
+"""
+import atexit
+import os
+import shutil
+import tempfile
 
 os.environ["MPNC_CACHE_DIR"] = "off"
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _JAX_CACHE = tempfile.mkdtemp(prefix="mpnc-tests-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
+    atexit.register(shutil.rmtree, _JAX_CACHE, True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+
+import jax  # noqa: E402  (after the cache settings, which JAX reads at import)
+import pytest  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")
