@@ -60,6 +60,13 @@ def benchmark_help(name: str) -> str:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:   # every benchmark needs the package and its dependencies: say so, not a traceback
+        importlib.import_module("jax")
+        importlib.import_module("mpnc_jax")
+    except ImportError as err:
+        print(f"python -m benchmarks: {err}; install the project first (pip install -e \".[test]\")",
+              file=sys.stderr)
+        return 1
     listing = "\n".join(f"  {n:<11s} {(importlib.import_module(m).__doc__ or '').strip().splitlines()[0]}"
                         for n, m in REGISTRY.items()) if ("-h" in argv or "--help" in argv) else ""
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0],

@@ -18,8 +18,6 @@ machine is shared: compare rows of one run). Used for ``benchmarks/RESULTS.md``.
 """
 from __future__ import annotations
 
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,4 +129,13 @@ def main(batch: int = 64, single: bool = False) -> dict:
 
 
 if __name__ == "__main__":
-    main(single="--single" in sys.argv[1:])
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.profile_dare", description=__doc__.strip(),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--single", action="store_true", help="one solve per sample, no vmap (default: batched)")
+    ap.add_argument("--batch", type=int, default=64, help="batch size of the batched layout (default 64)")
+    a = ap.parse_args()
+    if a.batch < 1:
+        ap.error(f"--batch must be >= 1, got {a.batch}")
+    main(batch=a.batch, single=a.single)

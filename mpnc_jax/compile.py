@@ -15,7 +15,9 @@ never stops a flight. Nothing global changes (no ``XLA_FLAGS``, no
 with JAX's defaults. JAX accepts ``compiler_options`` only on a top-level jit
 (a nested one raises), so only the drivers that are never traced inside another
 program use :func:`jit`: the flight programs (:mod:`mpnc_jax.flight`), the speed
-sweep and the sharded Monte-Carlo batch. Library functions keep plain ``jax.jit``.
+sweep and the sharded Monte-Carlo batch, and the private set-up programs called
+eagerly (trim, linearization at trim, design gain, start state, flight metrics:
+:data:`SETUP_COMPILER_OPTIONS`). Library functions keep plain ``jax.jit``.
 
 :func:`aot` compiles a jitted function ahead of time for given arguments
 (``lower(...).compile()``), times the compile on its own and keeps the
@@ -42,13 +44,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["DEFAULT_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit",
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "SETUP_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit",
            "use_executable_store"]
 
 _log = logging.getLogger("mpnc_jax")
 
 #: Options :func:`jit` requests by default (read-only; pass ``compiler_options=`` to change).
 DEFAULT_COMPILER_OPTIONS: Mapping[str, Any] = MappingProxyType({"xla_cpu_use_fusion_emitters": False})
+#: Options for set-up programs that run a handful of times per process (the helicopter's
+#: Newton trim and hover linearization, the design LQ gain): the defaults plus XLA's
+#: backend optimization level 0. Their run time is milliseconds and their compile seconds:
+#: the helicopter's set-up (trim, linearization, design gain) took 9.9 core-seconds under
+#: plain ``jax.jit``, 6.5 with the defaults and 4.0 with these (jax 0.10.2; 13.4 -> 7.2 on
+#: jax 0.12.1; ``benchmarks/RESULTS.md``, session 8). Results differ from the default
+#: level's at round-off only. Not for hot programs: MPNC's update ran ~1.6x slower at
+#: level 0.
+SETUP_COMPILER_OPTIONS: Mapping[str, Any] = MappingProxyType(
+    {**DEFAULT_COMPILER_OPTIONS, "xla_backend_optimization_level": 0})
 
 
 @functools.lru_cache(maxsize=None)

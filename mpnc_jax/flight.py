@@ -21,7 +21,6 @@ Stage cost (eq. 3) is scored with ``CostWeights`` from :mod:`mpnc_jax.mpnc.cost`
 from __future__ import annotations
 
 import concurrent.futures
-import functools
 import threading
 import time
 from typing import Any, NamedTuple
@@ -31,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
-from mpnc_jax.compile import aot, is_compiled, jit
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, is_compiled, jit
 from mpnc_jax.control.controller import Observation, observe
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
@@ -391,7 +390,7 @@ def metrics(records: StepRecord, final: FlightState, dt: float, model, task) -> 
     return out
 
 
-@functools.partial(jax.jit, static_argnums=(7,))
+@jit(static_argnums=(7,), compiler_options=SETUP_COMPILER_OPTIONS)
 def _metrics_jit(scored, cost, e, u, c, code, crash_step, dt, model, task):
     recs = StepRecord(None, None, None, None, e, u, c, cost, scored, None)
     return metrics(recs, FlightState(None, None, None, code, crash_step), dt, model, task)

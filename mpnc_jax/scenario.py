@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, jit
 from mpnc_jax.control.feedback import HeadingLQController, LQController, SDREController, design_lq_gain
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.flight import FlightSpec
@@ -123,7 +124,7 @@ def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int
                     jnp.asarray(z_scale), optimizer, dict(mpnc_defaults or {}))
 
 
-@jax.jit
+@jit(compiler_options=SETUP_COMPILER_OPTIONS)
 def _initial_x(model, truth, s0):
     return model.observe(truth.measure(s0))
 

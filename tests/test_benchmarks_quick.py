@@ -226,3 +226,32 @@ def test_distributed_summary_of_chunk_and_compile_seconds():
     # a process that flew nothing is shown, and adds nothing to the rate
     got = _steady(chunks[:2], [{"process": 0, "seconds": 2.5}, {"process": 1, "seconds": None}], chunk=4)
     assert got["chunks_flown"] == "2/0" and got["chunk_s"] == "1.00/-" and got["steady_flights_per_s"] == 4.0
+
+
+def test_dispatcher_without_the_dependencies_says_so_in_one_line(monkeypatch, capsys):
+    import importlib
+
+    import benchmarks.__main__ as dispatcher
+
+    real = importlib.import_module
+
+    def no_jax(name, *args):
+        if name == "jax":
+            raise ModuleNotFoundError("No module named 'jax'")
+        return real(name, *args)
+
+    monkeypatch.setattr(dispatcher.importlib, "import_module", no_jax)
+    assert dispatcher.main(["riccati", "--help"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "No module named 'jax'" in err and "pip install -e" in err
+
+
+def test_profile_dare_help_prints_its_options_without_profiling():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    r = subprocess.run([sys.executable, "-m", "benchmarks.profile_dare", "--help"], capture_output=True, text=True,
+                       timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0 and "--single" in r.stdout and "--batch" in r.stdout
+    assert "us per system" not in r.stdout

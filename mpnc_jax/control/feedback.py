@@ -10,13 +10,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mpnc_jax.compile import aot
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, jit
 from mpnc_jax.control.controller import Controller
 from mpnc_jax.linalg.riccati import solve_dare_certified
 from mpnc_jax.control.sdre import SDRE
 
 
-@jax.jit
+@jit(compiler_options=SETUP_COMPILER_OPTIONS)
 def _lq_gain(plant, x, Q, R):
     Phi, Gamma = plant.sdc(x)
     return solve_dare_certified(Phi, Gamma, Q, R).K

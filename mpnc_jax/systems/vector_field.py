@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, jit
 from mpnc_jax.control.sdc import auto_sdc
 from mpnc_jax.linalg.discretize import discretize
 from mpnc_jax.systems.base import Plant, TruthOf
@@ -212,8 +213,8 @@ def find_trim(residual: Callable, z0, *, tol: float = 1e-10, max_iter: int = 50)
     """Gauss-Newton (least-squares steps) on ``residual(z) = 0`` from ``z0`` (eager, float64
     where enabled). Returns ``z``; ``ValueError`` when ``|residual|_inf > tol`` at the end."""
     z = jnp.asarray(z0, dtype=jnp.result_type(float))
-    r_fn = jax.jit(residual)
-    J_fn = jax.jit(jax.jacfwd(residual))
+    r_fn = jit(residual, compiler_options=SETUP_COMPILER_OPTIONS)   # run a few times: cheap compiles
+    J_fn = jit(jax.jacfwd(residual), compiler_options=SETUP_COMPILER_OPTIONS)
     r = np.asarray(r_fn(z))
     for _ in range(max_iter):
         if np.max(np.abs(r)) <= tol:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS
+from mpnc_jax.compile import jit as mjit
 from mpnc_jax.systems.helicopter import truth
 from mpnc_jax.systems.helicopter.design import residualize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
@@ -29,15 +31,23 @@ def fast_indices(p: HelicopterParams) -> tuple[int, ...]:
     return tuple(idx + [22, 23, 24, 25])
 
 
-@jax.jit
-def deriv_and_jacobians(p: HelicopterParams, s: jax.Array, c: jax.Array):
-    """``(s_dot (26,), A = d deriv/ds (26, 26), B = d deriv/dc (26, 4))`` in one program.
-
-    The Newton trim and :func:`linearize` both run this compiled program, so a
-    process compiles the truth model's Jacobian once.
-    """
+def _deriv_and_jacobians(p: HelicopterParams, s: jax.Array, c: jax.Array):
     (A, B), d = jax.jacfwd(lambda s, c: (truth.deriv(p, s, c),) * 2, argnums=(0, 1), has_aux=True)(s, c)
     return d, A, B
+
+
+@jax.jit
+def deriv_and_jacobians(p: HelicopterParams, s: jax.Array, c: jax.Array):
+    """``(s_dot (26,), A = d deriv/ds (26, 26), B = d deriv/dc (26, 4))`` in one program
+    (plain ``jax.jit``: usable inside a user's jit, vmap or grad)."""
+    return _deriv_and_jacobians(p, s, c)
+
+
+#: :func:`deriv_and_jacobians` for eager set-up, top-level calls only: the Newton trim and
+#: the hover plant's linearization both run this one program (so a process compiles the
+#: truth model's Jacobian once), compiled with
+#: :data:`mpnc_jax.compile.SETUP_COMPILER_OPTIONS`.
+setup_deriv_and_jacobians = mjit(_deriv_and_jacobians, compiler_options=SETUP_COMPILER_OPTIONS)
 
 
 def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -16,7 +16,6 @@ deviations from it. Build with :func:`hover_plant` (trims in float64).
 """
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -24,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS
+from mpnc_jax.compile import jit as mjit
 from mpnc_jax.systems.envelope import (
     CRASH_ATTITUDE,
     CRASH_ENVELOPE,
@@ -34,7 +35,7 @@ from mpnc_jax.systems.envelope import (
 )
 from mpnc_jax.systems.base import Plant
 from mpnc_jax.systems.helicopter import design, truth
-from mpnc_jax.systems.helicopter.linearize import fast_indices, linearize
+from mpnc_jax.systems.helicopter.linearize import fast_indices, setup_deriv_and_jacobians
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 from mpnc_jax.systems.helicopter.trim import trim
 
@@ -164,7 +165,7 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
     if status is not None:
         status("linearizing the truth model at trim (quasi-steady rotor, inflow and servos)")
-    A, B = linearize(params, tr.s, tr.c)
+    _, A, B = setup_deriv_and_jacobians(params, tr.s, tr.c)   # trim's compiled program
     # residualize the dynamic non-rigid states (rotor, inflow, servo; the tail inflow
     # only when it is dynamic); rows come out in controller order
     keep = tuple(range(12)) + tuple(int(i) for i in fast_indices(params))
@@ -189,7 +190,7 @@ def placeholder_plant(params: HelicopterParams | None = None) -> HelicopterPlant
     return HelicopterPlant(params=params, c_trim=z(truth.N_U), s_trim=z(truth.N_STATE), B_r=z(12, truth.N_U))
 
 
-@functools.partial(jax.jit, static_argnames="keep")
+@mjit(static_argnames="keep", compiler_options=SETUP_COMPILER_OPTIONS)
 def _quasi_steady_B(A, B, keep: tuple):
     """``B_r (12, 4)`` of the truth linearization restricted to ``keep`` (one compiled program)."""
     idx = np.asarray(keep)

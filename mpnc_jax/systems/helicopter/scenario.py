@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, jit
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.scenario import CONTROLLERS as GENERIC_CONTROLLERS
@@ -51,7 +52,7 @@ def check_speed(speed: float) -> float:
     return SYSTEM.speed.check(speed)
 
 
-@jax.jit
+@jit(compiler_options=SETUP_COMPILER_OPTIONS)
 def _start_state(plant: HelicopterPlant, path):
     pos0, _, psi0 = path.target(0.0)
     return plant.initial_state(pos0, psi0)

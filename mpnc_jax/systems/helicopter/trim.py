@@ -21,7 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax.systems.helicopter import truth
-from mpnc_jax.systems.helicopter.linearize import deriv_and_jacobians
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS
+from mpnc_jax.compile import jit as mjit
+from mpnc_jax.systems.helicopter.linearize import setup_deriv_and_jacobians
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 _DEG = math.pi / 180.0
@@ -83,7 +85,7 @@ def _residual(p: HelicopterParams, z, speed, altitude):
     return r
 
 
-@jax.jit
+@mjit(compiler_options=SETUP_COMPILER_OPTIONS)
 def _assemble_jacobian(p: HelicopterParams, z, speed, altitude):
     """(s, c) at the unknowns ``z`` and their Jacobians ``ds/dz`` (26, n), ``dc/dz`` (4, n)."""
     (dS, dC), (s, c) = jax.jacfwd(lambda z: (_assemble(p, z, speed, altitude),) * 2, has_aux=True)(z)
@@ -99,7 +101,7 @@ def _newton(p: HelicopterParams, z0, speed: float, altitude: float):
     """Damped Newton on the trim residual; returns (z, residual) as numpy arrays.
 
     Each iteration runs two compiled programs: :func:`_assemble_jacobian` (small)
-    and :func:`~mpnc_jax.systems.helicopter.linearize.deriv_and_jacobians`, the same
+    and :data:`~mpnc_jax.systems.helicopter.linearize.setup_deriv_and_jacobians`, the same
     program that linearizes the trimmed plant, so trim and linearization compile the
     truth model's Jacobian once. Stops at the round-off floor (``||r|| < 1e-3 *
     RESIDUAL_TOL``, or no halving of ``||r||`` over three iterations once below
@@ -111,7 +113,7 @@ def _newton(p: HelicopterParams, z0, speed: float, altitude: float):
     r = None
     for _ in range(_N_NEWTON + 1):
         s, c, dS, dC = _assemble_jacobian(p, jnp.asarray(z), speed, altitude)
-        d, A, B = (np.asarray(a) for a in deriv_and_jacobians(p, s, c))
+        d, A, B = (np.asarray(a) for a in setup_deriv_and_jacobians(p, s, c))
         r = d[rows]
         rn = float(np.linalg.norm(r)) if np.all(np.isfinite(r)) else np.inf
         if not np.isfinite(rn) or rn < 1e-3 * RESIDUAL_TOL:

@@ -16,10 +16,10 @@ Controllers come from the generic factory (:func:`mpnc_jax.scenario.make_control
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, jit
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.scenario import CONTROLLERS as GENERIC_CONTROLLERS
@@ -109,7 +109,7 @@ QUADROTOR_OPTIMIZER = quadrotor_optimizer(hover_plant())
 MPNC_DEFAULTS: dict = {}
 
 
-@jax.jit
+@jit(compiler_options=SETUP_COMPILER_OPTIONS)
 def _start(plant: QuadrotorPlant, task: FigureEightTask):
     x_des0 = task.desired_at(0.0)
     return plant.initial_state(x_des0[0:3], x_des0[8])
