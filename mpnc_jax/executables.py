@@ -58,6 +58,7 @@ import logging
 import os
 import pickle
 import platform
+import re
 import sys
 import tempfile
 import threading
@@ -270,6 +271,9 @@ def _initialize_cpu_kernels() -> None:
     _KERNELS_READY.append(True)
 
 
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
 def _program_digest(lowered) -> str | None:
     """SHA-256 of what a lowered program computes: its text, its input and output trees
     (static values of the results are not in the text) and its hoisted constants (JAX 0.12
@@ -279,7 +283,9 @@ def _program_digest(lowered) -> str | None:
     if consts is None:
         return None
     h = hashlib.sha256(lowered.as_text().encode())
-    h.update(f"{lowered.in_tree}\n{lowered.out_tree}".encode())
+    # the trees' text names functions in static data with their memory address, which
+    # differs in every process (a stale entry's program never matched): without it
+    h.update(_ADDRESS.sub("", f"{lowered.in_tree}\n{lowered.out_tree}").encode())
     h.update(tree_digest([np.asarray(c) for c in consts]))
     return h.hexdigest()
 

@@ -116,6 +116,70 @@ def test_a_later_process_loads_the_program_untraced_and_never_one_of_changed_cod
     assert traced and np.allclose(w, _expected(0.5, 3.0), rtol=1e-13, atol=1e-15)
 
 
+FN_PROGRAM = '''
+import jax, jax.numpy as jnp
+from typing import Callable
+from mpnc_jax import pytree
+
+def act(x):
+    return jnp.tanh(x) + 0.25
+
+class Cfg(pytree.PyTreeNode):
+    f: Callable = pytree.field(pytree_node=False)   # a function in static data (as FlightSpec holds)
+
+def program(cfg, x):
+    print("TRACED", flush=True)
+    return cfg.f(x) * 2.0
+'''
+
+FN_DRIVER = '''
+import json, os
+import jax, jax.stages, numpy as np
+jax.config.update("jax_enable_x64", True)
+_compile = jax.stages.Lowered.compile
+def compile_(self, *a, **k):       # an XLA compile of the program (not of an option probe)
+    if "@jit_program" in self.as_text():
+        print("COMPILED", flush=True)
+    return _compile(self, *a, **k)
+jax.stages.Lowered.compile = compile_
+from mpnc_jax import compile as C
+import fnprog
+C.use_executable_store(os.environ["STORE"])
+x = np.array([0.5, -1.0])
+exe, _ = C.aot(C.jit(fnprog.program), fnprog.Cfg(f=fnprog.act), x)
+print("RESULT " + json.dumps(np.asarray(exe(fnprog.Cfg(f=fnprog.act), x)).tolist()))
+'''
+
+
+def test_a_stale_entry_of_the_same_program_is_reused_without_compiling(tmp_path):
+    """A program whose arguments hold a function (the flight programs hold the plant's feature
+    map): when only an unrelated loaded file changed, the stored executable is reused after
+    one trace, not compiled again. Its digest once named the function's memory address,
+    which differs in every process, so every stale entry was compiled afresh (alternating
+    ``mpnc`` and ``python -m mpnc_jax.cli``, whose ``__main__`` files differ, compiled the
+    flight programs every time)."""
+    (tmp_path / "fnprog.py").write_text(textwrap.dedent(FN_PROGRAM))
+    (tmp_path / "driver.py").write_text(textwrap.dedent(FN_DRIVER))
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}", "STORE": str(tmp_path / "store")}
+
+    def run():
+        p = subprocess.run([sys.executable, str(tmp_path / "driver.py")], capture_output=True, text=True,
+                           timeout=300, env=env)
+        assert p.returncode == 0, p.stderr[-3000:]
+        out = p.stdout.splitlines()
+        x = np.asarray(json.loads(next(ln for ln in out if ln.startswith("RESULT "))[7:]))
+        return "TRACED" in out, "COMPILED" in out, x
+
+    expected = (np.tanh(np.array([0.5, -1.0])) + 0.25) * 2.0
+    traced, compiled, x = run()
+    assert traced and compiled and np.allclose(x, expected, rtol=1e-14)
+    assert run()[:2] == (False, False)                 # loaded, untraced
+    os.utime(tmp_path / "driver.py", ns=(1, 1))        # __main__ "changed": the entry is stale
+    traced, compiled, y = run()
+    assert traced and not compiled and np.array_equal(x, y)
+    assert run()[:2] == (False, False)                 # renewed: loaded again
+
+
 def test_a_module_of_the_same_name_from_another_file_is_not_served_the_stored_program(tmp_path):
     # two checkouts (or scripts) with a module "prog" of different code, one store
     store = tmp_path / "store"
