@@ -44,8 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["DEFAULT_COMPILER_OPTIONS", "SETUP_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache", "is_compiled", "jit",
-           "use_executable_store"]
+__all__ = ["DEFAULT_COMPILER_OPTIONS", "SETUP_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache",
+           "is_compiled", "jit", "use_executable_store"]
 
 _log = logging.getLogger("mpnc_jax")
 

@@ -15,7 +15,7 @@ import numpy as np
 from mpnc_jax.compile import SETUP_COMPILER_OPTIONS
 from mpnc_jax.compile import jit as mjit
 from mpnc_jax.systems.helicopter import truth
-from mpnc_jax.systems.helicopter.design import residualize
+from mpnc_jax.systems.helicopter.design import _is_concrete, residualize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 RIGID_IDX = tuple(range(12))  # u v w p q r phi theta psi x y z
@@ -44,15 +44,19 @@ def deriv_and_jacobians(p: HelicopterParams, s: jax.Array, c: jax.Array):
 
 
 #: :func:`deriv_and_jacobians` for eager set-up, top-level calls only: the Newton trim and
-#: the hover plant's linearization both run this one program (so a process compiles the
-#: truth model's Jacobian once), compiled with
+#: eager :func:`linearize` calls (the hover plant's among them) run this one program, so a
+#: process compiles the truth model's Jacobian once; compiled with
 #: :data:`mpnc_jax.compile.SETUP_COMPILER_OPTIONS`.
 setup_deriv_and_jacobians = mjit(_deriv_and_jacobians, compiler_options=SETUP_COMPILER_OPTIONS)
 
 
 def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Continuous Jacobians ``A = d deriv/ds`` (26, 26) and ``B = d deriv/dc`` (26, 4)."""
-    _, A, B = deriv_and_jacobians(p, s, c)
+    """Continuous Jacobians ``A = d deriv/ds`` (26, 26) and ``B = d deriv/dc`` (26, 4).
+
+    Called eagerly it runs the trim's compiled program (:data:`setup_deriv_and_jacobians`);
+    inside a jit, vmap or grad, the plain jitted :func:`deriv_and_jacobians`."""
+    eager = _is_concrete(*jax.tree.leaves((p, s, c)))
+    _, A, B = (setup_deriv_and_jacobians if eager else deriv_and_jacobians)(p, s, c)
     return A, B
 
 

@@ -35,7 +35,7 @@ from mpnc_jax.systems.envelope import (
 )
 from mpnc_jax.systems.base import Plant
 from mpnc_jax.systems.helicopter import design, truth
-from mpnc_jax.systems.helicopter.linearize import fast_indices, setup_deriv_and_jacobians
+from mpnc_jax.systems.helicopter.linearize import fast_indices, linearize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 from mpnc_jax.systems.helicopter.trim import trim
 
@@ -165,7 +165,7 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
     if status is not None:
         status("linearizing the truth model at trim (quasi-steady rotor, inflow and servos)")
-    _, A, B = setup_deriv_and_jacobians(params, tr.s, tr.c)   # trim's compiled program
+    A, B = linearize(params, tr.s, tr.c)   # eager: the trim's compiled program
     # residualize the dynamic non-rigid states (rotor, inflow, servo; the tail inflow
     # only when it is dynamic); rows come out in controller order
     keep = tuple(range(12)) + tuple(int(i) for i in fast_indices(params))
