@@ -35,9 +35,15 @@ import jax
 from flax import serialization
 from jax.tree_util import GetAttrKey
 
-__all__ = ["PyTreeNode", "dataclass", "field"]
+__all__ = ["PyTreeNode", "dataclass", "field", "is_concrete"]
 
 _MARK = "_mpnc_pytree"
+
+
+def is_concrete(*xs) -> bool:
+    """True when none of ``xs`` is a JAX tracer (``None`` entries are skipped): the call runs
+    eagerly, so values may be read on the host (input checks, eager-only errors)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
 
 
 def field(pytree_node: bool = True, **kwargs) -> Any:

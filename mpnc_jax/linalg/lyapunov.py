@@ -31,7 +31,7 @@ from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
-from mpnc_jax.linalg.solve import gj_solve, small_solve
+from mpnc_jax.linalg.solve import small_solve
 
 __all__ = ["solve_stein", "solve_lyapunov"]
 

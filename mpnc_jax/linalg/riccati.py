@@ -96,6 +96,7 @@ import numpy as np
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
+from mpnc_jax.pytree import is_concrete
 from mpnc_jax.linalg.lyapunov import (
     _lyap_item,
     _smith_nan,
@@ -201,10 +202,6 @@ def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squari
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
 
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
-
-
 def _prepare(name: str, A, B, Q, R, E, S, discrete: bool):
     """Convert to one float dtype; eager validation with clear ValueErrors."""
     A_, B_ = jnp.asarray(A), jnp.asarray(B)
@@ -236,7 +233,7 @@ def _prepare(name: str, A, B, Q, R, E, S, discrete: bool):
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     cast = [None if x is None else x.astype(dtype) for _, x in named]
-    if _is_concrete(*cast):
+    if is_concrete(*cast):
         npa = {label: np.asarray(x, dtype=np.float64) for (label, _), x in zip(named, cast) if x is not None}
         for label, x in npa.items():
             if not np.all(np.isfinite(x)):

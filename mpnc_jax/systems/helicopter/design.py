@@ -64,6 +64,7 @@ import numpy as np
 from mpnc_jax.systems.rotations import euler321_body_to_world
 from mpnc_jax.linalg.discretize import discretize, expm
 from mpnc_jax.linalg.solve import gj_solve
+from mpnc_jax.pytree import is_concrete
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 __all__ = [
@@ -93,15 +94,11 @@ TRUTH_FAST = np.arange(12, N_TRUTH, dtype=np.int64)
 _SMALL = 1e-4  # |a| below which sin(a)/a uses its Maclaurin series
 
 
-def _is_concrete(*arrays) -> bool:
-    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
-
-
 def _check_vector(name: str, x, n: int) -> jax.Array:
     x = jnp.asarray(x)
     if x.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {x.shape}")
-    if _is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
+    if is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
         raise ValueError(f"{name}: non-finite entries in {x}")
     return x
 

@@ -15,7 +15,8 @@ import numpy as np
 from mpnc_jax.compile import SETUP_COMPILER_OPTIONS
 from mpnc_jax.compile import jit as mjit
 from mpnc_jax.systems.helicopter import truth
-from mpnc_jax.systems.helicopter.design import _is_concrete, residualize
+from mpnc_jax.pytree import is_concrete
+from mpnc_jax.systems.helicopter.design import residualize
 from mpnc_jax.systems.helicopter.params import HelicopterParams
 
 RIGID_IDX = tuple(range(12))  # u v w p q r phi theta psi x y z
@@ -55,7 +56,7 @@ def linearize(p: HelicopterParams, s: jax.Array, c: jax.Array) -> tuple[jax.Arra
 
     Called eagerly it runs the trim's compiled program (:data:`setup_deriv_and_jacobians`);
     inside a jit, vmap or grad, the plain jitted :func:`deriv_and_jacobians`."""
-    eager = _is_concrete(*jax.tree.leaves((p, s, c)))
+    eager = is_concrete(*jax.tree.leaves((p, s, c)))
     _, A, B = (setup_deriv_and_jacobians if eager else deriv_and_jacobians)(p, s, c)
     return A, B
 

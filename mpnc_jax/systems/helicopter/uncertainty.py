@@ -97,14 +97,10 @@ def sample(key: jax.Array, scale, sigma: Perturbation = SIGMA, truncate: float =
     return Perturbation(**vals)
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def apply(params: HelicopterParams, pert: Perturbation) -> HelicopterParams:
     """A copy of ``params`` with ``pert`` applied (truth plant only)."""
     leaves = jax.tree.leaves(pert)
-    if all(_is_concrete(x) for x in leaves):
+    if pytree.is_concrete(*leaves):
         arr = np.asarray([np.asarray(x, dtype=float) for x in leaves])
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"perturbation has non-finite entries: {pert}")
