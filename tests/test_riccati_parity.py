@@ -171,6 +171,28 @@ def test_generalized_dare_scipy_cases(case):
     assert np.max(np.abs(sl.eigvals(a - b @ K, e_))) < 1
 
 
+def test_generalized_care_with_e_and_s_where_scipys_balancing_is_off():
+    """A random stable CARE with a non-identity ``E`` and a cross term ``S``. scipy 1.17.1's
+    default (``balanced=True``) returned an X with residual 2.5e-2 here (found in session 9);
+    its ``balanced=False`` solves it to round-off. Ours: round-off residual, equal to that one."""
+    rng = np.random.default_rng(0)
+    n, m = 4, 2
+    a = rng.normal(size=(n, n)) - 3.0 * np.eye(n)
+    b = rng.normal(size=(n, m))
+    e = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    s = 0.1 * rng.normal(size=(n, m))
+    q, r = np.eye(n), np.eye(m)
+    sol = solve_care_certified(a, b, q, r, E=e, S=s)
+    assert bool(sol.ok)
+    x = np.asarray(sol.P)
+    out = e.T @ x @ b + s
+    res = a.T @ x @ e + e.T @ x @ a + q - out @ np.linalg.solve(r, out.T)
+    assert np.max(np.abs(res)) < 1e-13, np.max(np.abs(res))
+    np.testing.assert_allclose(x, sl.solve_continuous_are(a, b, q, r, e, s, balanced=False), rtol=1e-10, atol=1e-14)
+    K = np.asarray(sol.K)
+    assert np.max(sl.eigvals(a - b @ K, e).real) < 0
+
+
 @pytest.mark.parametrize("eq", ["care", "dare"])
 def test_skipped_e_with_s_gh23336(eq):
     a = np.array([[-0.9, 0.25], [0, -1.1]])
