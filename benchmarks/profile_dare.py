@@ -42,6 +42,34 @@ def _spectral_radius_v0(M, squarings=40):
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
 
 
+def _pd_by_elimination(M):
+    """True where the symmetric (n, n) ``M`` is positive definite: every pivot of an
+    unpivoted symmetric elimination positive (Sylvester), unrolled (no LAPACK call)."""
+    n = M.shape[-1]
+    ok = jnp.ones((), bool)
+    for k in range(n):
+        piv = M[k, k]
+        ok = ok & (piv > 0)
+        col = M[:, k] / jnp.where(piv > 0, piv, 1.0)
+        M = M - jnp.outer(col, M[k, :])
+    return ok
+
+
+def _lyapunov_certificate(Acl, X, margin, pd):
+    """A stability certificate from the Lyapunov inequality, the lever of issue 14 item 5:
+    ``X > 0`` and ``X - Acl' X Acl - delta X > 0`` prove ``rho(Acl)^2 <= 1 - delta``;
+    ``delta = 1 - (1 - margin)^2`` makes it the test ``rho < 1 - margin``. Scale-free
+    (both sides scale with X). Measured here only, not shipped."""
+    delta = 1.0 - (1.0 - margin) ** 2
+    M = X - Acl.T @ X @ Acl
+    M = 0.5 * (M + M.T) - delta * X
+    return pd(X) & pd(M)
+
+
+def _pd_by_cholesky(M):
+    return jnp.all(jnp.isfinite(jnp.linalg.cholesky(M)))
+
+
 def main(batch: int = 64, single: bool = False) -> dict:
     jax.config.update("jax_enable_x64", True)
     from mpnc_jax.compile import jit
@@ -88,6 +116,18 @@ def main(batch: int = 64, single: bool = False) -> dict:
     if single:
         parts.append(("certified, looped Gauss-Jordan (lu_unbatched=False)", cert(looped_gj), (Phi, Gam)))
     Acl = jax.jit(over_samples(closed_loop))(Phi, Gam)
+    Pc = jax.jit(over_samples(cert(RiccatiOptions())))(Phi, Gam)
+    margin = float(np.sqrt(np.finfo(np.float64).eps))
+    lyap_elim = lambda A, X: _lyapunov_certificate(A, X, margin, _pd_by_elimination)  # noqa: E731
+    lyap_chol = lambda A, X: _lyapunov_certificate(A, X, margin, _pd_by_cholesky)     # noqa: E731
+    lyap_ok = {}
+    lyap_ok["elimination"] = bool(jnp.all(jax.jit(over_samples(lyap_elim))(Acl, Pc)))
+    parts += [
+        ("Lyapunov certificate alone (unrolled elimination)", lyap_elim, (Acl, Pc)),
+    ]
+    if single:   # LAPACK potrf only unbatched (no batched LAPACK factorization in vmapped programs)
+        lyap_ok["cholesky"] = bool(jnp.all(jax.jit(over_samples(lyap_chol))(Acl, Pc)))
+        parts.append(("Lyapunov certificate alone (LAPACK Cholesky)", lyap_chol, (Acl, Pc)))
     parts += [
         ("rho certificate alone (as shipped)", spectral_radius, (Acl,)),
         ("rho certificate alone (earlier loop)", _spectral_radius_v0, (Acl,)),
@@ -96,7 +136,8 @@ def main(batch: int = 64, single: bool = False) -> dict:
                                                                 unroll=not single), (Phi, Gam)),
         ("plant.sdc (design model)", p.sdc, (XB,)),
     ]
-    out = {"batch": per, "samples": T, "single": single}
+    out = {"batch": per, "samples": T, "single": single,
+           **{f"lyapunov certificate passes ({k})": v for k, v in lyap_ok.items()}}
     if single:
         # warm start: Newton-Kleinman (Hewer) steps from the previous sample's certified P
         P = jax.jit(jax.vmap(cert(RiccatiOptions())))(Phi, Gam)
@@ -120,7 +161,8 @@ def main(batch: int = 64, single: bool = False) -> dict:
         Phi[:, None] if single else Phi, Gam[:, None] if single else Gam)
     out["doubling_iterations_median"] = float(jnp.median(its))
     print(f"{'single' if single else f'batch {batch}'} x {T} samples; doubling iterations median "
-          f"{out['doubling_iterations_median']:.0f}")
+          f"{out['doubling_iterations_median']:.0f}; Lyapunov certificate passes on every sample: "
+          f"{out['lyapunov certificate passes (elimination)']}")
     for name, fn, args in parts:
         t = time_fn(jit(over_samples(fn)), *args, repeats=3)["median_s"]
         out[name] = t / T / per * 1e6
