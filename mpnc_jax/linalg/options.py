@@ -37,6 +37,10 @@ class RiccatiOptions(pytree.PyTreeNode):
       tol: relative increment at which the doubling stops; None: ``max(1e-14, 50 eps)``.
       newton_steps: Newton refinement steps after the doubling (residual-correction
         form; one takes ill-conditioned residuals from ~1e-10 to round-off).
+      refine_tol: the refinement runs only where the doubling's normwise relative residual
+        exceeds this (a residual at round-off is a backward-stable X already, which a
+        correction computed at the same precision cannot improve); None: ``100 eps``.
+        0 refines every solve. Batched solves skip it when no item of the batch needs it.
       fallback_newton: cap on Newton iterations of the fallback path, taken where the
         doubling breaks down (indefinite ``Q - S R^-1 S'``, singular ``R`` in the
         DARE): Newton from the gain of a regularized problem. 0 disables it.
@@ -63,6 +67,7 @@ class RiccatiOptions(pytree.PyTreeNode):
     maxiter: int = _static(60)
     tol: float | None = _static(None)
     newton_steps: int = _static(1)
+    refine_tol: float | None = _static(None)
     fallback_newton: int = _static(40)
     residual_tol: float | None = _static(None)
     check_stability: bool = _static(True)
@@ -80,7 +85,7 @@ class RiccatiOptions(pytree.PyTreeNode):
                 raise ValueError(f"RiccatiOptions.{name} must be a non-negative int, got {v!r}")
         if self.cpu_chunk is not None and (not isinstance(self.cpu_chunk, int) or self.cpu_chunk < 1):
             raise ValueError(f"RiccatiOptions.cpu_chunk must be a positive int or None, got {self.cpu_chunk!r}")
-        for name in ("tol", "residual_tol", "stability_margin"):
+        for name in ("tol", "residual_tol", "stability_margin", "refine_tol"):
             v = getattr(self, name)
             if v is not None and not (float(v) >= 0.0):
                 raise ValueError(f"RiccatiOptions.{name} must be >= 0 or None, got {v!r}")

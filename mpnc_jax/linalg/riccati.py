@@ -24,7 +24,10 @@ Algorithms (numerics in ``shared/reference/riccati.md``):
   Wang 2004) in a ``lax.while_loop``: quadratic convergence, 7-20 iterations on
   realistic systems. CARE by SDA-C (Chu, Fan, Lin 2005): a Cayley transform with
   shift ``gamma = ||H||_F / sqrt(2n)`` maps the CARE to a DARE-form doubling.
-  Then ``options.newton_steps`` Newton refinement steps.
+  Then ``options.newton_steps`` Newton refinement steps, where the doubling's normwise
+  relative residual is above ``options.refine_tol`` (default 100 eps; a residual at
+  round-off is a backward-stable answer that a same-precision correction cannot improve).
+  A batch refines only the items that need it, and only if some item does.
 * Fallback where the doubling breaks down (does not converge or is not finite:
   an indefinite ``Q - S R^-1 S'``, as in python-control's ``test_dare_g2`` or
   CAREX #11; a singular ``R`` in the DARE, DAREX #3 and #4): Newton-Hewer /
@@ -161,6 +164,10 @@ def _tol(opts: RiccatiOptions, dtype) -> float:
 
 def _residual_tol(opts: RiccatiOptions, dtype) -> float:
     return float(opts.residual_tol) if opts.residual_tol is not None else float(np.sqrt(_eps(dtype)))
+
+
+def _refine_tol(opts: RiccatiOptions, dtype) -> float:
+    return float(opts.refine_tol) if opts.refine_tol is not None else 100.0 * _eps(dtype)
 
 
 def _margin(opts: RiccatiOptions, dtype) -> float:
@@ -440,12 +447,10 @@ def _residual(args, X, discrete, unroll):
     return jnp.linalg.norm(res) / jnp.maximum(scale, jnp.finfo(X.dtype).tiny), K
 
 
-def _finish(args, X, iters, converged, opts, discrete, unroll):
-    """Newton refinement steps, then the certificate values (residual, rho)."""
+def _refined(args, X, opts, discrete, unroll):
+    """``opts.newton_steps`` Newton refinement steps from ``X``, then ``(X, residual, K(X))``."""
     A, B, Q, R = args[:4]
     S = args[4] if len(args) > 4 else None
-    n = A.shape[0]
-    eye = jnp.eye(n, dtype=A.dtype)
     for _ in range(opts.newton_steps):
         # Residual-correction form: with K = K(X), Ac = A - BK, the residual is
         # Ac'XAc + W(K) - X (DARE) / Ac'X + XAc + W(K) (CARE); the update solves
@@ -462,16 +467,49 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
         # A correction that did not converge (closed loop of X not stable enough for the
         # Smith cap) is skipped: the certificate then judges the doubling's X as it is.
         X = jnp.where(jnp.all(jnp.isfinite(dX)), _sym(X + dX), X)
-    residual, K0 = _residual(args, X, discrete, unroll)
-    Ac = A - B @ K0
+    residual, K = _residual(args, X, discrete, unroll)
+    return X, residual, K
+
+
+def _stability(args, K, opts, discrete, unroll):
+    """The certificate's stability value of the gain ``K``: rho(A - BK) (DARE), rho of the
+    balanced Cayley image (CARE); 0 where ``opts.check_stability`` is False."""
+    A, B = args[:2]
+    Ac = A - B @ K
     if not opts.check_stability:
-        rho = jnp.zeros((), A.dtype)
-    elif discrete:
-        rho = spectral_radius(Ac, squarings=opts.rho_squarings)
-    else:
-        g = balanced_gamma(Ac, _once(unroll))
-        rho = spectral_radius(small_solve(Ac - g * eye, Ac + g * eye, _once(unroll)),
-                              squarings=opts.rho_squarings)
+        return jnp.zeros((), A.dtype)
+    if discrete:
+        return spectral_radius(Ac, squarings=opts.rho_squarings)
+    eye = jnp.eye(A.shape[0], dtype=A.dtype)
+    g = balanced_gamma(Ac, _once(unroll))
+    return spectral_radius(small_solve(Ac - g * eye, Ac + g * eye, _once(unroll)), squarings=opts.rho_squarings)
+
+
+def _finish(args, X, iters, converged, opts, discrete, unroll):
+    """Newton refinement where the doubling's residual is above ``refine_tol`` (a
+    ``lax.cond``: skipped work is not done), then the certificate values (residual, rho)."""
+    residual, K = _residual(args, X, discrete, unroll)
+    if opts.newton_steps > 0:
+        X, residual, K = lax.cond(residual > _refine_tol(opts, X.dtype),
+                                  lambda: _refined(args, X, opts, discrete, unroll),
+                                  lambda: (X, residual, K))
+    return X, iters, converged, residual, _stability(args, K, opts, discrete, unroll)
+
+
+def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
+    """:func:`_finish` for a batch (leading axis): the refinement runs, for the items whose
+    residual needs it, only if some item does (a vmapped cond would run it for all)."""
+    residual, K = jax.vmap(lambda a, X: _residual(a, X, discrete, unroll))(args, X)
+    if opts.newton_steps > 0:
+        need = residual > _refine_tol(opts, X.dtype)
+
+        def run():
+            Xr, rr, Kr = jax.vmap(lambda a, X: _refined(a, X, opts, discrete, unroll))(args, X)
+            sel = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+            return sel(Xr, X), sel(rr, residual), sel(Kr, K)
+
+        X, residual, K = lax.cond(jnp.any(need), run, lambda: (X, residual, K))
+    rho = jax.vmap(lambda a, K: _stability(a, K, opts, discrete, unroll))(args, K)
     return X, iters, converged, residual, rho
 
 
@@ -502,7 +540,7 @@ def _nodiff_batched(*args, opts, discrete):
             return sel(Xf, X), sel(kf, k), sel(cf, c)
 
         X, k, c = lax.cond(jnp.any(need), run, lambda: (X, k, c))
-    return jax.vmap(lambda a, X, k, c: _finish(a, X, k, c, opts, discrete, unroll))(args, X, k, c)
+    return _finish_batched(args, X, k, c, opts, discrete, unroll)
 
 
 @functools.lru_cache(maxsize=None)
