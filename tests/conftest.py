@@ -52,6 +52,30 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+@pytest.fixture(scope="session")
+def _xdist_lock_folder(tmp_path_factory):
+    """The folder all workers of this run share: the parent of each worker's basetemp."""
+    return tmp_path_factory.getbasetemp().parent
+
+
+@pytest.fixture(autouse=True)
+def _alone_if_exclusive(request):
+    """Under pytest-xdist, run a test marked ``exclusive`` while no other test runs.
+
+    The multi-process tests start JAX processes with heartbeat timeouts of a few seconds;
+    beside another worker on a 2-core machine they were starved past them once
+    (``tests/xdist_lock.py``). In one process this does nothing.
+    """
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        yield
+        return
+    from xdist_lock import hold
+
+    with hold(request.getfixturevalue("_xdist_lock_folder"),
+              exclusive=request.node.get_closest_marker("exclusive") is not None):
+        yield
+
+
 # Helicopter fixtures shared by test_trim.py and test_helicopter_truth.py: the default
 # parameters and the hover trim at 100 ft, computed once per session.
 @pytest.fixture(scope="session")

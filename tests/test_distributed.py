@@ -18,6 +18,10 @@ import pytest
 
 from mpnc_jax import distributed
 
+# The tests that start processes (two-process jobs with heartbeat timeouts of a few seconds)
+# run while no other test does under pytest-xdist (conftest.py, xdist_lock.py).
+alone = pytest.mark.exclusive
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), "MPNC_CACHE_DIR": "off"}
 
@@ -87,11 +91,13 @@ def _launch(tmp_path, mode, timeout):
     return p, time.monotonic() - t0
 
 
+@alone
 def test_launcher_all_ok(tmp_path):
     p, _ = _launch(tmp_path, "ok", 30)
     assert p.returncode == 0, p.stderr
 
 
+@alone
 def test_launcher_names_a_killed_process_and_stops_the_others(tmp_path):
     p, wall = _launch(tmp_path, "die", 60)
     assert p.returncode == 1
@@ -99,6 +105,7 @@ def test_launcher_names_a_killed_process_and_stops_the_others(tmp_path):
     assert wall < 60   # the survivor sleeps 120 s: it was stopped, not waited for
 
 
+@alone
 def test_launcher_names_a_hung_process(tmp_path):
     p, wall = _launch(tmp_path, "hang", 4)
     assert p.returncode == 1
@@ -110,6 +117,7 @@ def test_launcher_names_a_hung_process(tmp_path):
 N, CHUNK, STEPS = 4, 2, 20
 
 
+@alone
 def test_montecarlo_on_two_processes_equals_one(tmp_path):
     """Same per-flight costs and crash codes, bit for bit, as the 1-process run with the same chunk."""
     import mpnc_jax
@@ -147,6 +155,7 @@ def test_montecarlo_on_two_processes_equals_one(tmp_path):
 GRID = ["-m", "benchmarks", "grid", "--quick", "--system", "cartpole", "--phi", "on,off", "--hidden", "16,8"]
 
 
+@alone
 def test_grid_killed_process_fails_the_job_by_name_and_its_rows_are_not_redone(tmp_path):
     """Items 0..4: sdre, mpnc (phi on; 16, 8), mpnc (phi off; 16, 8); process 1 flies items 1 and 3 (16 on, 16 off).
     It is killed once its first row is in the store; process 0 fails naming it; a rerun resumes that row."""
