@@ -140,7 +140,7 @@ def main(batch: int = 64, single: bool = False) -> dict:
            **{f"lyapunov certificate passes ({k})": v for k, v in lyap_ok.items()}}
     if single:
         # warm start: Newton-Kleinman (Hewer) steps from the previous sample's certified P
-        P = jax.jit(jax.vmap(cert(RiccatiOptions())))(Phi, Gam)
+        P = Pc
         P_prev = jnp.concatenate([P[:1], P[:-1]], axis=0)
 
         # timed unbatched (LU, as the single solve); the error check is vmapped (Gauss-Jordan:

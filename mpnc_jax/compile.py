@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["DEFAULT_COMPILER_OPTIONS", "SETUP_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache",
-           "is_compiled", "jit", "use_executable_store"]
+           "executable_store_path", "is_compiled", "jit", "use_executable_store"]
 
 _log = logging.getLogger("mpnc_jax")
 
@@ -156,18 +156,27 @@ def _aot_key(jitted, args) -> tuple:
     return (id(jitted), treedef, tuple(_aval_key(leaf) for leaf in leaves), context)
 
 
-def use_executable_store(path: str | None):
+def use_executable_store(path):
     """Keep :func:`aot`'s executables of :func:`jit` programs on disk under ``path`` (None:
     off, the default), so that later processes load them instead of tracing, lowering and
     compiling again (:mod:`mpnc_jax.executables` says what the key holds, when an entry is
     ignored, and what it cannot see: state a traced function reads beyond its arguments
     and its source files, such as module globals changed at run time).
-    Returns the previous store (an :class:`~mpnc_jax.executables.ExecutableStore` or None)."""
+    ``path`` may also be an :class:`~mpnc_jax.executables.ExecutableStore`, e.g. what an
+    earlier call returned, to restore it. Returns the previous store (an
+    :class:`~mpnc_jax.executables.ExecutableStore` or None)."""
     global _STORE
     from mpnc_jax.executables import ExecutableStore
 
-    previous, _STORE = _STORE, (None if path is None else ExecutableStore(path))
+    store = path if (path is None or isinstance(path, ExecutableStore)) else ExecutableStore(path)
+    previous, _STORE = _STORE, store
     return previous
+
+
+def executable_store_path() -> str | None:
+    """The folder :func:`use_executable_store` set, or None when executables are not stored."""
+    store = _STORE
+    return None if store is None else store.path
 
 
 def clear_cache() -> None:

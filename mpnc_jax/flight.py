@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
-from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, is_compiled, jit
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, executable_store_path, is_compiled, jit
 from mpnc_jax.control.controller import Observation, observe
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
@@ -299,16 +299,17 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     if jit_whole is None:
         jit_whole = not progress
     say = status or (lambda _msg: None)
+    how = "compiling" if executable_store_path() is None else "compiling (or loading from the cache)"
     if jit_whole:
         if not is_compiled(fly_scan_jit, spec, s0, key):
-            say("compiling the flight program")
+            say(f"{how} the flight program")
         compiled, comp_s = aot(fly_scan_jit, spec, s0, key)
         t1 = time.perf_counter()
         recs, pinfo, fs = jax.block_until_ready(compiled(spec, s0, key))
         return FlightResult(recs, pinfo, fs, None, time.perf_counter() - t1, comp_s)
 
     if not is_compiled(init_jit, spec, s0, key):
-        say("compiling the controller update and flight-step programs")
+        say(f"{how} the controller update and flight-step programs")
     init_c, comp_init = aot(init_jit, spec, s0, key)
     fs = jax.block_until_ready(init_c(spec, s0, key))
     plan_c, adv_c, comp_chunks = _compile_chunk_programs(spec, fs)

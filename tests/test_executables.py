@@ -266,6 +266,20 @@ def _plain(x):
     return jnp.sin(x) * 2
 
 
+def test_a_store_returned_by_use_executable_store_restores_it(tmp_path):
+    first = C.use_executable_store(str(tmp_path / "a"))
+    try:
+        assert C.executable_store_path() == str(tmp_path / "a")
+        prev = C.use_executable_store(str(tmp_path / "b"))
+        assert C.executable_store_path() == str(tmp_path / "b")
+        C.use_executable_store(prev)
+        assert C.executable_store_path() == str(tmp_path / "a")
+        C.use_executable_store(None)
+        assert C.executable_store_path() is None
+    finally:
+        C.use_executable_store(first)
+
+
 def test_programs_with_host_callbacks_are_not_stored_and_bad_entries_are_ignored(tmp_path):
     prev = C.use_executable_store(str(tmp_path))
     try:

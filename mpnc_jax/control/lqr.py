@@ -30,6 +30,7 @@ from jax import lax
 
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.riccati import RiccatiError, solve_care_certified, solve_dare_certified
+from mpnc_jax.pytree import is_concrete
 
 __all__ = ["dlqr", "lqr"]
 
@@ -53,7 +54,7 @@ def _default_R(B, R):
 
 def _check(name: str, sol) -> None:
     ok = sol.ok
-    if isinstance(ok, jax.core.Tracer):
+    if not is_concrete(ok):
         return
     if not bool(np.all(np.asarray(ok))):
         raise RiccatiError(

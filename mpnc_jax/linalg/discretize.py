@@ -23,6 +23,7 @@ from jax import lax
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS
 from mpnc_jax.linalg.solve import gj_solve
+from mpnc_jax.pytree import is_concrete
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
 
@@ -169,7 +170,7 @@ def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
         raise ValueError(f"discretize: B must be ({A.shape[0]}, m), got shape {B.shape}")
     if jnp.ndim(dt) != 0:
         raise ValueError(f"discretize: dt must be a scalar, got shape {jnp.shape(dt)}")
-    if not isinstance(dt, jax.core.Tracer) and not float(dt) > 0:
+    if is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"discretize: dt must be > 0, got {dt}")
     n, m = B.shape
     top = jnp.concatenate([A, B], axis=1).astype(dtype)

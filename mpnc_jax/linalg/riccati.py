@@ -99,7 +99,6 @@ import numpy as np
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
-from mpnc_jax.pytree import is_concrete
 from mpnc_jax.linalg.lyapunov import (
     _lyap_item,
     _smith_nan,
@@ -109,6 +108,7 @@ from mpnc_jax.linalg.lyapunov import (
 )
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.solve import LU, gj_solve, small_solve
+from mpnc_jax.pytree import is_concrete
 
 __all__ = [
     "RiccatiError",
@@ -496,6 +496,11 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
     return X, iters, converged, residual, _stability(args, K, opts, discrete, unroll)
 
 
+def _select(need, new, old):
+    """Per item of a batch (leading axis): the leaves of ``new`` where ``need``, else ``old``."""
+    return jax.tree.map(lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
 def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
     """:func:`_finish` for a batch (leading axis): the refinement runs, for the items whose
     residual needs it, only if some item does (a vmapped cond would run it for all)."""
@@ -505,8 +510,7 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
 
         def run():
             Xr, rr, Kr = jax.vmap(lambda a, X: _refined(a, X, opts, discrete, unroll))(args, X)
-            sel = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
-            return sel(Xr, X), sel(rr, residual), sel(Kr, K)
+            return _select(need, (Xr, rr, Kr), (X, residual, K))
 
         X, residual, K = lax.cond(jnp.any(need), run, lambda: (X, residual, K))
     rho = jax.vmap(lambda a, K: _stability(a, K, opts, discrete, unroll))(args, K)
@@ -536,8 +540,7 @@ def _nodiff_batched(*args, opts, discrete):
 
         def run():
             Xf, kf, cf = jax.vmap(lambda *a: _fallback(a, opts, discrete, unroll))(*args)
-            sel = lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
-            return sel(Xf, X), sel(kf, k), sel(cf, c)
+            return _select(need, (Xf, kf, cf), (X, k, c))
 
         X, k, c = lax.cond(jnp.any(need), run, lambda: (X, k, c))
     return _finish_batched(args, X, k, c, opts, discrete, unroll)

@@ -77,7 +77,7 @@ def scale_by_delta_bar_delta(
 def _check_dbd(learning_rate, kappa, phi, theta, min_rate, max_rate) -> None:
     """Validate concrete hyperparameters (traced ones, e.g. from :class:`Optimizer`, pass)."""
     vals = (learning_rate, kappa, phi, theta, min_rate, max_rate)
-    if any(isinstance(v, jax.core.Tracer) for v in vals):
+    if not pytree.is_concrete(*vals):
         return
     for name, v in (("learning_rate", learning_rate), ("kappa", kappa), ("min_rate", min_rate)):
         if not float(v) >= 0.0:

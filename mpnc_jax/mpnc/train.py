@@ -29,7 +29,7 @@ from mpnc_jax.mpnc.rollout import rollout
 
 def _concrete_float(a):
     """``float(a)`` for a concrete scalar, None for tracers / placeholders."""
-    if isinstance(a, jax.core.Tracer):
+    if not pytree.is_concrete(a):
         return None
     try:
         return float(a)
@@ -175,7 +175,7 @@ _train_horizon_jit = jax.jit(train_horizon, static_argnames=("strategy",))
 
 def check_state(s, name: str = "s") -> None:
     """``ValueError`` if a concrete state has non-finite entries (skipped under tracing)."""
-    if isinstance(s, jax.core.Tracer):
+    if not pytree.is_concrete(s):
         return
     a = np.asarray(s)
     if a.ndim != 1:

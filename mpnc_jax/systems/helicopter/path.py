@@ -270,10 +270,9 @@ def paper_path(speed=20.0, ramp_accel=4.0, hold=4.0) -> ReferencePath:
     Scalars may be traced (vmap over speeds).
     """
     for name, val in (("speed", speed), ("ramp_accel", ramp_accel)):
-        if not isinstance(val, jax.core.Tracer) and not (np.ndim(val) == 0 and float(val) > 0
-                                                         and np.isfinite(float(val))):
+        if pytree.is_concrete(val) and not (np.ndim(val) == 0 and float(val) > 0 and np.isfinite(float(val))):
             raise ValueError(f"paper_path: {name} must be a finite positive scalar, got {val!r}")
-    if not isinstance(hold, jax.core.Tracer) and not (np.ndim(hold) == 0 and float(hold) >= 0):
+    if pytree.is_concrete(hold) and not (np.ndim(hold) == 0 and float(hold) >= 0):
         raise ValueError(f"paper_path: hold must be a scalar >= 0, got {hold!r}")
     s_break, p0, t0, n0, kappa, psi0, dpsi, pts = _fillet_geometry(PAPER_CORNERS, PAPER_FILLET_RADII)
     f = jnp.result_type(float)
