@@ -368,7 +368,7 @@ def test_refinement_runs_where_the_doubling_residual_needs_it_and_only_there():
     assert float(never_easy.residual) < 100 * np.finfo(float).eps     # this item needs no refinement
     for i, s in enumerate(singles):
         assert bool(sb.ok[i]) and bool(s.ok)
-        np.testing.assert_allclose(np.asarray(sb.P[i]), np.asarray(s.P), rtol=1e-10, atol=1e-14 * np.abs(s.P).max())
+        np.testing.assert_allclose(np.asarray(sb.P[i]), np.asarray(s.P), rtol=1e-11, atol=1e-14 * np.abs(s.P).max())
     # item 1 is the batch's unrefined doubling result, bit for bit (always refining moves it by
     # 5.6e-17 here, and CAREX #1 above by 4.4e-16); item 0 was refined
     sb_never = jax.jit(jax.vmap(lambda *xs: solve_care_certified(*xs, options=never)))(*batch)
