@@ -501,13 +501,12 @@ def cmd_compare(a, status: Status) -> int:
     import concurrent.futures
     import importlib
 
-    from mpnc_jax.compile import executable_store_path
+    from mpnc_jax.compile import compiling_phrase
 
     sc = _scenario(a, status)
     opts = _mpnc_options(a)
     prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
-    how = "compiling" if executable_store_path() is None else "compiling (or loading from the cache)"
-    status(f"{how} the programs of {', '.join(a.controllers)} concurrently")
+    status(f"{compiling_phrase()} the programs of {', '.join(a.controllers)} concurrently")
     compiling, all_lowered = _compile_all(prepared, sc.s0)
     # one thread draws every plot while the flights fly; it imports matplotlib (~0.4 s of
     # Python) once the tracings, which need the GIL as much, are done

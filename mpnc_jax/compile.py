@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["DEFAULT_COMPILER_OPTIONS", "SETUP_COMPILER_OPTIONS", "accepted_options", "aot", "clear_cache",
-           "executable_store_path", "is_compiled", "jit", "use_executable_store"]
+           "compiling_phrase", "executable_store_path", "is_compiled", "jit", "use_executable_store"]
 
 _log = logging.getLogger("mpnc_jax")
 
@@ -177,6 +177,12 @@ def executable_store_path() -> str | None:
     """The folder :func:`use_executable_store` set, or None when executables are not stored."""
     store = _STORE
     return None if store is None else store.path
+
+
+def compiling_phrase() -> str:
+    """How a status line names what :func:`aot` is about to do: ``"compiling"``, or with the
+    executable store on ``"compiling (or loading from the cache)"`` (a warm run loads)."""
+    return "compiling" if executable_store_path() is None else "compiling (or loading from the cache)"
 
 
 def clear_cache() -> None:

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpnc_jax import pytree
-from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, executable_store_path, is_compiled, jit
+from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, aot, compiling_phrase, is_compiled, jit
 from mpnc_jax.control.controller import Observation, observe
 from mpnc_jax.mpnc.cost import CostWeights, stage_cost
 from mpnc_jax.systems.envelope import CRASH_REASONS, CrashMonitor
@@ -299,7 +299,7 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     if jit_whole is None:
         jit_whole = not progress
     say = status or (lambda _msg: None)
-    how = "compiling" if executable_store_path() is None else "compiling (or loading from the cache)"
+    how = compiling_phrase()
     if jit_whole:
         if not is_compiled(fly_scan_jit, spec, s0, key):
             say(f"{how} the flight program")

@@ -270,12 +270,14 @@ def test_a_store_returned_by_use_executable_store_restores_it(tmp_path):
     first = C.use_executable_store(str(tmp_path / "a"))
     try:
         assert C.executable_store_path() == str(tmp_path / "a")
+        assert C.compiling_phrase() == "compiling (or loading from the cache)"
         prev = C.use_executable_store(str(tmp_path / "b"))
         assert C.executable_store_path() == str(tmp_path / "b")
         C.use_executable_store(prev)
         assert C.executable_store_path() == str(tmp_path / "a")
         C.use_executable_store(None)
         assert C.executable_store_path() is None
+        assert C.compiling_phrase() == "compiling"
     finally:
         C.use_executable_store(first)
 
