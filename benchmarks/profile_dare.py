@@ -4,11 +4,13 @@ The DAREs of the 20 ft/s SDRE test flight (450 samples). Batched (default): each
 sample's controller state copied into a batch of 64 (relative perturbation 1e-3),
 solved as one ``lax.scan`` over the samples with a ``vmap`` over the batch inside (the
 layout of a vmapped flight). ``--single``: one solve per sample in a ``lax.scan``, no
-vmap (the layout of a single flight). Public API only, except two reference rows that
-are local copies of earlier code: the certified solve with the default
-:class:`~mpnc_jax.linalg.RiccatiOptions`, then with settings switched off (no Newton
-step; no stability certificate either), the spectral-radius certificate alone (as
-shipped, and the earlier one-normalization-per-squaring loop), a Stein solve, one
+vmap (the layout of a single flight). Public API, the certificate's Lyapunov proof
+(``riccati._lyapunov_proves``) and a local copy of an earlier spectral-radius loop: the
+certified solve with the default :class:`~mpnc_jax.linalg.RiccatiOptions`, then with
+settings switched off (no Newton step; no stability certificate either), the Lyapunov
+proof alone (the certificate's stability test since session 11), the spectral-radius
+estimate alone (reported as ``spectral_radius``; the earlier
+one-normalization-per-squaring loop too), a Stein solve, one
 Gauss-Jordan solve, and the design-model evaluation ``plant.sdc``. With ``--single``
 also: the looped Gauss-Jordan solves (``lu_unbatched=False``, the unbatched solve
 before issue 14's item 5), and warm starts: one and two Newton-Kleinman steps from the
@@ -42,40 +44,13 @@ def _spectral_radius_v0(M, squarings=40):
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
 
 
-def _pd_by_elimination(M):
-    """True where the symmetric (n, n) ``M`` is positive definite: every pivot of an
-    unpivoted symmetric elimination positive (Sylvester), unrolled (no LAPACK call)."""
-    n = M.shape[-1]
-    ok = jnp.ones((), bool)
-    for k in range(n):
-        piv = M[k, k]
-        ok = ok & (piv > 0)
-        col = M[:, k] / jnp.where(piv > 0, piv, 1.0)
-        M = M - jnp.outer(col, M[k, :])
-    return ok
-
-
-def _lyapunov_certificate(Acl, X, margin, pd):
-    """A stability certificate from the Lyapunov inequality, the lever of issue 14 item 5:
-    ``X > 0`` and ``X - Acl' X Acl - delta X > 0`` prove ``rho(Acl)^2 <= 1 - delta``;
-    ``delta = 1 - (1 - margin)^2`` makes it the test ``rho < 1 - margin``. Scale-free
-    (both sides scale with X). Measured here only, not shipped."""
-    delta = 1.0 - (1.0 - margin) ** 2
-    M = X - Acl.T @ X @ Acl
-    M = 0.5 * (M + M.T) - delta * X
-    return pd(X) & pd(M)
-
-
-def _pd_by_cholesky(M):
-    return jnp.all(jnp.isfinite(jnp.linalg.cholesky(M)))
-
-
 def main(batch: int = 64, single: bool = False) -> dict:
     jax.config.update("jax_enable_x64", True)
     from mpnc_jax.compile import jit
     from mpnc_jax.flight import fly
     from mpnc_jax.linalg import RiccatiOptions, gj_solve, solve_dare_certified, solve_stein, spectral_radius
-    from mpnc_jax.linalg.solve import small_solve
+    from mpnc_jax.linalg.riccati import _lyapunov_proves
+    from mpnc_jax.linalg.solve import LU, small_solve
     from mpnc_jax.systems.helicopter.scenario import flight_spec, helicopter_scenario, make_controller
 
     sc = helicopter_scenario()
@@ -118,8 +93,8 @@ def main(batch: int = 64, single: bool = False) -> dict:
     Acl = jax.jit(over_samples(closed_loop))(Phi, Gam)
     Pc = jax.jit(over_samples(cert(RiccatiOptions())))(Phi, Gam)
     margin = float(np.sqrt(np.finfo(np.float64).eps))
-    lyap_elim = lambda A, X: _lyapunov_certificate(A, X, margin, _pd_by_elimination)  # noqa: E731
-    lyap_chol = lambda A, X: _lyapunov_certificate(A, X, margin, _pd_by_cholesky)     # noqa: E731
+    lyap_elim = lambda A, X: _lyapunov_proves(A, X, margin, True)   # noqa: E731  (unrolled elimination)
+    lyap_chol = lambda A, X: _lyapunov_proves(A, X, margin, LU)     # noqa: E731  (LAPACK Cholesky)
     lyap_ok = {}
     lyap_ok["elimination"] = bool(jnp.all(jax.jit(over_samples(lyap_elim))(Acl, Pc)))
     parts += [
@@ -129,7 +104,7 @@ def main(batch: int = 64, single: bool = False) -> dict:
         lyap_ok["cholesky"] = bool(jnp.all(jax.jit(over_samples(lyap_chol))(Acl, Pc)))
         parts.append(("Lyapunov certificate alone (LAPACK Cholesky)", lyap_chol, (Acl, Pc)))
     parts += [
-        ("rho certificate alone (as shipped)", spectral_radius, (Acl,)),
+        ("rho estimate alone (the reported spectral_radius)", spectral_radius, (Acl,)),
         ("rho certificate alone (earlier loop)", _spectral_radius_v0, (Acl,)),
         ("Stein solve (rho ~ 0.99 A)", lambda A, B: solve_stein(0.99 * A, Q), (Phi, Gam)),
         ("one Gauss-Jordan solve (n, 2n)", lambda A, B: gj_solve(jnp.eye(n) + A @ A.T, jnp.concatenate([A, A], 1),

@@ -19,10 +19,21 @@ about 0.5 MFLOP, ~10 us at one AVX2 core's peak (``vs_arith``: per-solve time / 
 Context row: the single solve with ``RiccatiOptions(lu_unbatched=False)`` (the looped
 pure-jnp elimination instead of LAPACK LU in the unbatched program), timed in the same
 process, so that the LU lever's before/after needs no second run.
+
+Dispatch row: the same single solve in a child process started with
+``jax_cpu_enable_async_dispatch=False`` (JAX reads it when the CPU client starts, so it
+cannot be switched in this process): each call then runs on the calling thread instead
+of being handed to a worker thread and waited for. For a ~0.2 ms program that hand-off is
+a large share of the call (``benchmarks/RESULTS.md``, session 11). Not in quick mode.
 """
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -98,6 +109,27 @@ def _scipy_loop(fn, systems, k):
     return times
 
 
+def single_stats(n: int, m: int, batch: int, repeats: int, number: int) -> dict:
+    """``_interleaved`` statistics of ``jit(solve_dare)`` on the benchmark's first system."""
+    A, B, Q, R, _, _ = c2d_systems(batch, n, m)
+    args1 = tuple(jnp.asarray(x[0]) for x in (A, B, Q, R))
+    return _interleaved([jax.jit(solve_dare)], args1, repeats=repeats, number=number)[0]
+
+
+def _single_sync_dispatch(n: int, m: int, batch: int, repeats: int, number: int) -> dict | None:
+    """:func:`single_stats` in a child process with synchronous CPU dispatch (None if it failed)."""
+    code = ("import json, jax; jax.config.update('jax_cpu_enable_async_dispatch', False); "
+            "jax.config.update('jax_enable_x64', True); from benchmarks.riccati import single_stats; "
+            f"print(json.dumps(single_stats({n}, {m}, {batch}, {repeats}, {number})))")
+    root = str(Path(__file__).resolve().parent.parent)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+        return json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 else None
+    except (OSError, subprocess.TimeoutExpired, ValueError, IndexError):
+        return None
+
+
 def run(quick: bool = False) -> dict:
     # quick: tiny n keeps the unrolled Gauss-Jordan (and so the compiles) small.
     n, m = (2, 1) if quick else (12, 4)
@@ -138,6 +170,7 @@ def run(quick: bool = False) -> dict:
     t_batch_unc = time_fn(batched_unc, jA, jB, jQ, jR, repeats=repeats)
     t_vg1 = time_fn(vg_single, *args1, jW[0], repeats=repeats, number=number)
     t_vgb = time_fn(vg_batched, jA, jB, jQ, jR, jW, repeats=repeats)
+    t_sync = None if quick else _single_sync_dispatch(n, m, batch, repeats, number)
 
     # ---- accuracy / certificate on the batch
     sol = jax.jit(jax.vmap(solve_dare_certified))(jA, jB, jQ, jR)
@@ -161,6 +194,14 @@ def run(quick: bool = False) -> dict:
          "goal14": "<= 0.15 ms and scipy/jax >= 8",
          "met14": t_single["median_s"] <= 0.15e-3 and sd / t_single["median_s"] >= 8,
          "vs_arith": va(t_single["median_s"])},
+        *([] if t_sync is None else [
+            {"task": "DARE single, synchronous dispatch (child process, jax_cpu_enable_async_dispatch=False)",
+             "n": n, "m": m, "batch": 1, "per_solve_ms": t_sync["median_s"] * ms, "p95_ms": t_sync["p95_s"] * ms,
+             "compile_s": t_sync["first_s"], "ratio": t_sync["median_s"] / sd,
+             "goal": "jax/scipy <= 1", "met": t_sync["median_s"] <= sd,
+             "goal14": "<= 0.15 ms and scipy/jax >= 8",
+             "met14": t_sync["median_s"] <= 0.15e-3 and sd / t_sync["median_s"] >= 8,
+             "vs_arith": va(t_sync["median_s"])}]),
         {"task": "context: DARE single, looped Gauss-Jordan (lu_unbatched=False)", "n": n, "m": m, "batch": 1,
          "per_solve_ms": t_single_gj["median_s"] * ms, "p95_ms": t_single_gj["p95_s"] * ms,
          "compile_s": t_single_gj["first_s"], "ratio": t_single_gj["median_s"] / sd,
@@ -205,6 +246,10 @@ def run(quick: bool = False) -> dict:
         f"single solve: LAPACK LU {t_single['median_s'] * ms:.3f} ms vs looped Gauss-Jordan "
         f"{t_single_gj['median_s'] * ms:.3f} ms ({t_single_gj['median_s'] / t_single['median_s']:.2f}x); "
         f"load average {_loadavg()}.",
+        ("single solve with synchronous dispatch: not run (quick mode)" if quick else
+         "single solve with synchronous dispatch: the child process failed" if t_sync is None else
+         f"single solve with synchronous dispatch (child process): {t_sync['median_s'] * ms:.3f} ms against "
+         f"{t_single['median_s'] * ms:.3f} ms here ({t_single['median_s'] / t_sync['median_s']:.2f}x)"),
         f"scipy: median of {n_scipy} calls; jax: median of {repeats} samples "
         f"({number} calls each for single rows); first (compiling) call excluded.",
     ]

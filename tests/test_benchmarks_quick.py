@@ -255,26 +255,3 @@ def test_profile_dare_help_prints_its_options_without_profiling():
                        timeout=120, cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0 and "--single" in r.stdout and "--batch" in r.stdout
     assert "us per system" not in r.stdout
-
-
-def test_profile_dares_lyapunov_certificate_row_certifies_what_it_should():
-    """The measured lever (profile_dare's Lyapunov certificate): its PD test agrees with
-    numpy's eigenvalues, and it accepts a stable closed loop with its Stein cost matrix and
-    rejects a PD X for an unstable one (no X > 0 has X - A'XA > 0 when rho(A) >= 1)."""
-    import numpy as np
-
-    from benchmarks.profile_dare import _lyapunov_certificate, _pd_by_cholesky, _pd_by_elimination
-    from mpnc_jax.linalg import solve_stein
-
-    rng = np.random.default_rng(3)
-    for _ in range(40):
-        G = rng.normal(size=(6, 6))
-        M = G @ G.T + rng.uniform(-3.0, 3.0) * np.eye(6)
-        assert bool(_pd_by_elimination(jnp.asarray(M))) == bool(np.all(np.linalg.eigvalsh(M) > 0))
-    margin = 1.5e-8
-    for rho, expect in ((0.9, True), (0.999, True), (1.05, False)):
-        A = rng.normal(size=(8, 8))
-        A = rho * A / np.max(np.abs(np.linalg.eigvals(A)))
-        X = np.asarray(solve_stein(A.T, np.eye(8))) if rho < 1 else np.eye(8) + 0.1 * np.ones((8, 8))
-        for pd in (_pd_by_elimination, _pd_by_cholesky):
-            assert bool(_lyapunov_certificate(jnp.asarray(A), jnp.asarray(X), margin, pd)) == expect, (rho, pd)

@@ -556,6 +556,124 @@ def test_spectral_radius_estimate():
     assert float(spectral_radius(np.zeros((3, 3)))) == 0.0
 
 
+def test_looped_spectral_radius_is_the_unrolled_estimate():
+    """The certificate's fallback (a ``fori_loop``) computes what :func:`spectral_radius` does."""
+    from mpnc_jax.linalg.riccati import _spectral_radius_looped
+
+    rng = np.random.default_rng(8)
+    Ms = rng.normal(size=(40, 7, 7)) * rng.uniform(0.1, 2.0, size=(40, 1, 1))
+    for sq in (31, 40, 41):
+        a = np.asarray(jax.vmap(lambda M, sq=sq: spectral_radius(M, squarings=sq))(Ms))
+        b = np.asarray(jax.jit(jax.vmap(lambda M, sq=sq: _spectral_radius_looped(M, sq)))(Ms))
+        assert np.max(np.abs(a - b) / a) < 1e-13, sq
+
+
+def _lyapunov_cases(n=6, count=60, seed=9):
+    """Closed loops Ac with spectral radii from 0.3 to 1.3 and a symmetric X: the Stein
+    solution of Ac'XAc - X + I = 0 where Ac is stable (so X - Ac'XAc = I), else a random
+    positive definite X."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        M = rng.normal(size=(n, n))
+        if i % 3 == 0:                       # non-normal: a scaled Jordan-like block on top
+            M = M + 3.0 * np.diag(np.ones(n - 1), 1)
+        rho = np.linspace(0.3, 1.3, count)[i]
+        Ac = M * rho / np.max(np.abs(np.linalg.eigvals(M)))
+        if rho < 1.0:
+            X = sl.solve_discrete_lyapunov(Ac.T, np.eye(n))
+        else:
+            L = rng.normal(size=(n, n))
+            X = L @ L.T + np.eye(n)
+        out.append((Ac, 0.5 * (X + X.T), np.max(np.abs(np.linalg.eigvals(Ac)))))
+    return out
+
+
+@pytest.mark.parametrize("method", ["lu", True, False])
+def test_lyapunov_proof_is_sound_and_proves_well_margined_loops(method):
+    """The DARE certificate's stability proof (X > 0 and X - Ac'XAc - delta X > 0, with room
+    for round-off) never passes where rho(Ac) >= 1 - margin (checked against eigenvalues),
+    and it passes where the margin is ample and X - Ac'XAc is the identity. All three
+    factorizations (LAPACK Cholesky, unrolled and looped elimination) agree."""
+    from mpnc_jax.linalg.riccati import _exceeds, _lyapunov_proves
+
+    rng = np.random.default_rng(3)
+    exceeds = jax.jit(lambda M, tau: _exceeds(M, tau, method))
+    for _ in range(40):                      # the factorization's test against eigenvalues
+        G = rng.normal(size=(6, 6))
+        M = G @ G.T + rng.uniform(-3.0, 3.0) * np.eye(6)
+        lam = np.linalg.eigvalsh(M)
+        assert bool(exceeds(M, 0.0)) == bool(lam[0] > 0)
+        assert bool(exceeds(M, lam[0] - 1e-6)) and not bool(exceeds(M, lam[0] + 1e-6))
+    margin = float(np.sqrt(np.finfo(float).eps))
+    proves = jax.jit(lambda Ac, X: _lyapunov_proves(Ac, X, margin, method))
+    n_proved = 0
+    for Ac, X, rho in _lyapunov_cases():
+        p = bool(proves(Ac, X))
+        if rho >= 1.0 - margin:
+            assert not p, rho
+        if rho <= 0.95:
+            assert p, rho
+        n_proved += p
+    assert n_proved >= 35
+    # Right at the margin: rho = 1 - margin / 2 is inside the unit circle but not by the margin.
+    Ac = np.diag([1.0 - margin / 2, 0.5, -0.3])
+    X = sl.solve_discrete_lyapunov(Ac.T, np.eye(3))
+    assert not bool(proves(Ac, X))
+    assert bool(proves(np.diag([1.0 - 4 * margin, 0.5, -0.3]), sl.solve_discrete_lyapunov(
+        np.diag([1.0 - 4 * margin, 0.5, -0.3]), np.eye(3))))
+    # A semidefinite or indefinite X proves nothing; neither does a non-finite one.
+    assert not bool(proves(np.diag([0.5, 0.1, 0.2]), np.diag([1.0, 0.0, 1.0])))
+    assert not bool(proves(np.diag([0.5, 0.1, 0.2]), np.diag([1.0, -1.0, 1.0])))
+    assert not bool(proves(np.diag([0.5, 0.1, 0.2]), np.diag([1.0, np.nan, 1.0])))
+
+
+def test_certificate_uses_the_estimate_where_the_proof_fails():
+    """Where the Lyapunov proof cannot pass (Q = 0: X = 0, or Q + K'RK singular) the
+    certificate falls back to the spectral-radius estimate, single and batched alike."""
+    from mpnc_jax.linalg.riccati import _lyapunov_proves
+
+    margin = float(np.sqrt(np.finfo(float).eps))
+    A = np.diag([0.9, 0.5, -0.2])
+    B = np.eye(3)[:, :2] + 0.1
+    sol = solve_dare_certified(A, B, np.zeros((3, 3)), np.eye(2))      # X = 0, K = 0, stable A
+    assert bool(sol.ok) and np.all(np.asarray(sol.P) == 0.0) and np.all(np.asarray(sol.K) == 0.0)
+    assert not bool(_lyapunov_proves(jnp.asarray(A), jnp.asarray(sol.P), margin, "lu"))
+    # Low-rank Q: the proof fails on some items; each item is still certified as scipy solves it.
+    A4, B4, Q4, R4 = batch(dare_system, "lowrankQ", 11, 5, 2, count=12)
+    A4[0], B4[0], Q4[0], R4[0] = np.pad(A, ((0, 2), (0, 2))) + np.diag([0, 0, 0, 0.3, 0.1]), \
+        np.pad(B, ((0, 2), (0, 0))), np.zeros((5, 5)), np.eye(2)
+    batched = _vdare(A4, B4, Q4, R4)
+    proofs = []
+    for i in range(len(A4)):
+        single = solve_dare_certified(A4[i], B4[i], Q4[i], R4[i])
+        assert bool(single.ok) == bool(batched.ok[i]), i
+        if bool(single.ok):
+            Ac = A4[i] - B4[i] @ np.asarray(single.K)
+            assert np.max(np.abs(np.linalg.eigvals(Ac))) < 1.0 - margin
+            proofs.append(bool(_lyapunov_proves(jnp.asarray(Ac), single.P, margin, "lu")))
+            np.testing.assert_allclose(single.P, sl.solve_discrete_are(A4[i], B4[i], Q4[i], R4[i]),
+                                       rtol=1e-8, atol=1e-10)
+    assert not all(proofs), "no item exercised the estimate"
+
+
+def test_programs_that_do_not_read_the_estimate_leave_it_out():
+    """The unrolled spectral-radius estimate is only reported: a program that uses P or K
+    (the SDRE, the flights) compiles without its ~40 squarings (XLA's dead-code pass), and
+    its certificate is the Lyapunov proof."""
+    n, m = 6, 2
+    A, B, Q, R = _good(n, m)
+
+    def flops(f):
+        ca = jax.jit(f).lower(A, B, Q, R).compile().cost_analysis()
+        return float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
+
+    without = flops(lambda *a: solve_dare_certified(*a).K)
+    with_rho = flops(lambda *a: (lambda s: (s.K, s.spectral_radius))(solve_dare_certified(*a)))
+    squarings = 40 * 2 * n ** 3
+    assert with_rho - without > 0.5 * squarings, (without, with_rho)
+
+
 # ----------------------------------------------------------------------------- Gauss-Jordan
 
 

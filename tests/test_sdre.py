@@ -127,3 +127,46 @@ def test_sdre_config_object_matches_function_and_is_a_pytree():
     assert len(leaves) == 2  # Q, R (fallback None); `discrete` is static
     u = jax.jit(lambda d, x: d.control(_nonlinear_sdc, x, e))(design, x)
     np.testing.assert_allclose(u, -b.K @ e, rtol=1e-12)
+
+
+def test_definite_weights_leave_the_newton_fallback_out_with_the_same_gains():
+    """An SDRE built from concrete Q > 0, R > 0 solves without the Riccati solver's Newton
+    fallback (``fallback_newton = 0``: a smaller program); semidefinite, indefinite,
+    non-square, non-finite or traced weights keep it. The gains are those of the default
+    solve, bit for bit, and ``replace`` re-checks the weights."""
+    from mpnc_jax.control.sdre import definite_weights
+    from mpnc_jax.linalg import DEFAULT_OPTIONS
+
+    Q, R = jnp.diag(jnp.array([1.0, 0.5, 2.0])), jnp.eye(1)
+    design = SDRE(Q=Q, R=R)
+    assert design.weights_definite and design.solve_options.fallback_newton == 0
+    assert design.options == DEFAULT_OPTIONS           # what the user gave is kept as given
+    x = jnp.array([0.1, 0.2, -0.3])
+    a, b = design.gain(_nonlinear_sdc, x), sdre_gain(_nonlinear_sdc, x, Q, R)
+    np.testing.assert_array_equal(a.K, b.K)
+    np.testing.assert_array_equal(a.P, b.P)
+    semi = design.replace(Q=jnp.diag(jnp.array([1.0, 0.0, 2.0])))
+    assert not semi.weights_definite and semi.solve_options == DEFAULT_OPTIONS
+    assert not definite_weights(jnp.diag(jnp.array([1.0, -1.0, 2.0])), R)
+    assert not definite_weights(Q, jnp.zeros((1, 1)))
+    assert not definite_weights(jnp.ones(3), R)
+    assert not definite_weights(Q.at[0, 0].set(jnp.nan), R)
+    seen = []
+    jax.jit(lambda Q: seen.append(SDRE(Q=Q, R=R).weights_definite) or Q)(Q)
+    assert seen == [False]                              # traced weights: not checked, fallback kept
+    assert jax.tree_util.tree_structure(design) != jax.tree_util.tree_structure(semi)
+
+
+def test_fallback_under_vmap_matches_per_state():
+    """The fallback's cost runs under ``lax.cond`` (only where the solve failed); under vmap
+    that is a select, and each state gets what it gets alone."""
+    plant = ScalarPlant()
+    Q, R, Kfb = jnp.eye(1), jnp.eye(1), jnp.array([[0.5]])
+    xs = jnp.array([0.0, 1.0, -0.5])
+    vm = jax.vmap(lambda x: sdre_gain(plant.sdc, x, Q, R, fallback_K=Kfb))(xs[:, None])
+    for i, x in enumerate(xs):
+        g = sdre_gain(plant.sdc, x[None], Q, R, fallback_K=Kfb)
+        np.testing.assert_array_equal(vm.ok[i], g.ok)
+        np.testing.assert_allclose(vm.K[i], g.K, rtol=1e-13)
+        np.testing.assert_allclose(vm.P[i], g.P, rtol=1e-13)
+    assert not bool(vm.ok[0]) and bool(vm.ok[1])

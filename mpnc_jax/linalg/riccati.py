@@ -59,11 +59,26 @@ Certificate (every solve carries one; ``ok`` is a boolean array):
 
     ok = converged (increment < tol within maxiter, or the fallback Newton converged)
          & residual < residual_tol        (normwise relative, default sqrt(eps))
-         & spectral_radius < 1 - margin   (default margin sqrt(eps))
+         & stable: rho < 1 - margin       (default margin sqrt(eps))
 
-``spectral_radius`` is ``rho(E^-1 (A - BK))`` for the DARE (scale-free: the unit
-circle), estimated eig-free by ``options.rho_squarings`` normalized repeated
-squarings. For the CARE it is rho of the Cayley image ``(Ac - gI)^-1 (Ac + gI)``
+DARE stability is first *proven* with the solution itself as Lyapunov function:
+``X > 0`` and ``X - Ac' X Ac - delta X > 0`` (``delta = 1 - (1 - margin)^2``,
+``Ac = A - BK`` reduced, each with room for its round-off) imply
+``rho(Ac) < 1 - margin``. Since ``X - Ac'XAc = Q + K'RK`` for the DARE solution,
+this passes wherever that weight is definite enough against X (the SDRE designs
+and flights in this package: every sample). It costs two products and one
+Cholesky factorization (unbatched: LAPACK ``potrf``; batched: an unrolled
+elimination, no LAPACK call). Where it proves nothing (a semidefinite
+``Q + K'RK``, e.g. ``Q = 0``), the spectral-radius estimate decides, in a
+``lax.cond`` (a batch runs it for its items only if some item needs it).
+For the CARE the estimate always decides.
+
+``spectral_radius`` (reported) is ``rho(E^-1 (A - BK))`` for the DARE (scale-free:
+the unit circle), estimated eig-free by ``options.rho_squarings`` normalized
+repeated squarings; a program that does not read it leaves its squarings out
+(XLA's dead-code pass: the SDRE and the flights, which read ``P``, ``K`` and ``ok``).
+The certificate's estimate and the reported one are the same computation (a loop and
+its unrolled copy; equal to round-off). For the CARE it is rho of the Cayley image ``(Ac - gI)^-1 (Ac + gI)``
 (``< 1`` iff ``Re eig(Ac) < 0``) with the *balanced* shift
 ``g = sqrt(||Ac||_F / ||Ac^-1||_F)``, the geometric mean of the largest and
 smallest eigenvalue magnitudes: the image does not change when the problem is
@@ -134,7 +149,9 @@ class RiccatiSolution(NamedTuple):
       K: (m, n) optimal gain, ``u = -K x``; NaN where ``ok`` is False.
       residual: () normwise relative residual of the returned (unmasked) iterate.
       spectral_radius: () ``rho(E^-1(A - BK))`` (DARE) or ``rho`` of its balanced
-        Cayley image (CARE); 0 where ``options.check_stability`` is False.
+        Cayley image (CARE), the eig-free estimate; 0 where ``options.check_stability``
+        is False. Reported only: the DARE certificate proves stability by the Lyapunov
+        test first (module docstring).
       iterations: () int, doubling iterations taken (plus fallback Newton iterations).
       ok: () bool certificate.
     """
@@ -207,6 +224,82 @@ def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squari
         w = w / 2.0
     logr = logr + jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny)) * w
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
+
+
+def _spectral_radius_looped(M: jax.Array, squarings: int) -> jax.Array:
+    """:func:`spectral_radius` as a ``fori_loop`` (the same operations in the same order: one
+    loop body instead of ``squarings // 2`` unrolled copies). Small to compile and slower to
+    run in a scan: the certificate's fallback where the Lyapunov test proves nothing."""
+    M = lax.stop_gradient(jnp.asarray(M))
+    tiny = jnp.finfo(M.dtype).tiny
+
+    def body(_, c):
+        M, logr, w = c
+        safe = jnp.maximum(jnp.linalg.norm(M), tiny)
+        Mn = M / safe
+        M2 = Mn @ Mn
+        return M2 @ M2, logr + jnp.log(safe) * w, w / 4.0
+
+    one = jnp.ones((), M.dtype)
+    M, logr, w = lax.fori_loop(0, squarings // 2, body, (M, jnp.zeros((), M.dtype), one))
+    if squarings % 2:
+        safe = jnp.maximum(jnp.linalg.norm(M), tiny)
+        Mn = M / safe
+        logr = logr + jnp.log(safe) * w
+        M = Mn @ Mn
+        w = w / 2.0
+    logr = logr + jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny)) * w
+    return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
+
+
+def _exceeds(M: jax.Array, tau, method) -> jax.Array:
+    """Whether the symmetric (n, n) ``M - tau I`` is positive definite: its Cholesky
+    factorization does not break down. ``method``: ``LU`` (unbatched programs) LAPACK
+    ``potrf``; else an unpivoted symmetric elimination (every pivot positive, Sylvester),
+    unrolled (True) or looped (False); no LAPACK call in batched programs."""
+    n = M.shape[-1]
+    M = M - tau * jnp.eye(n, dtype=M.dtype)
+    if method == LU:
+        return jnp.all(jnp.isfinite(jnp.linalg.cholesky(M)))
+
+    def step(k, c):
+        M, ok = c
+        piv = M[k, k]
+        good = piv > 0
+        col = M[:, k] / jnp.where(good, piv, 1.0)
+        return M - jnp.outer(col, M[k, :]), ok & good
+
+    c = (M, jnp.ones((), bool))
+    if method:
+        for k in range(n):
+            c = step(k, c)
+        return c[1]
+    return lax.fori_loop(0, n, step, c)[1]
+
+
+def _lyapunov_proves(Ac: jax.Array, X: jax.Array, margin: float, method) -> jax.Array:
+    """True where ``X > 0`` and ``X - Ac' X Ac - delta X > 0`` hold with room for their
+    round-off, ``delta = 1 - (1 - margin)^2``: then every eigenvalue of ``Ac`` has
+    ``|lambda|^2 < 1 - delta``, i.e. ``rho(Ac) < 1 - margin`` (a proof, not an estimate;
+    scale-free: both sides scale with X). For the DARE solution,
+    ``X - Ac'XAc = Q + K'RK``, so the test passes when the stage weight of the gain is
+    definite enough against X; False means "not proven" (a semidefinite ``Q + K'RK``, an
+    ill-conditioned X), not "unstable". Two products and two Cholesky factorizations,
+    against the estimate's 40 squarings."""
+    n = X.shape[0]
+    eps = _eps(X.dtype)
+    delta = 1.0 - (1.0 - margin) ** 2
+    Xs = _sym(X)
+    nx, na = jnp.linalg.norm(Xs), jnp.linalg.norm(Ac)
+    M = _sym(Xs - Ac.T @ Xs @ Ac) - delta * Xs
+    # round-off of the computed matrices and of the factorization (Frobenius bounds)
+    tau_x = 4.0 * n * eps * nx
+    tau_m = 4.0 * n * eps * (1.0 + na * na) * nx
+    if method == LU:   # one LAPACK call: the block diagonal of both
+        Z = jnp.zeros_like(Xs)
+        D = jnp.block([[Xs - tau_x * jnp.eye(n, dtype=X.dtype), Z], [Z, M - tau_m * jnp.eye(n, dtype=X.dtype)]])
+        return _exceeds(D, 0.0, LU) & jnp.isfinite(nx) & jnp.isfinite(na)
+    return _exceeds(Xs, tau_x, method) & _exceeds(M, tau_m, method) & jnp.isfinite(nx) & jnp.isfinite(na)
 
 
 def _prepare(name: str, A, B, Q, R, E, S, discrete: bool):
@@ -472,28 +565,62 @@ def _refined(args, X, opts, discrete, unroll):
 
 
 def _stability(args, K, opts, discrete, unroll):
-    """The certificate's stability value of the gain ``K``: rho(A - BK) (DARE), rho of the
-    balanced Cayley image (CARE); 0 where ``opts.check_stability`` is False."""
+    """The certificate's reported stability value of the gain ``K``: rho(A - BK) (DARE),
+    rho of the balanced Cayley image (CARE); 0 where ``opts.check_stability`` is False.
+    Unrolled squarings; a program that does not read it drops it (XLA's dead-code pass)."""
     A, B = args[:2]
     Ac = A - B @ K
     if not opts.check_stability:
         return jnp.zeros((), A.dtype)
     if discrete:
         return spectral_radius(Ac, squarings=opts.rho_squarings)
-    eye = jnp.eye(A.shape[0], dtype=A.dtype)
+    return spectral_radius(_cayley(Ac, unroll), squarings=opts.rho_squarings)
+
+
+def _cayley(Ac, unroll):
+    eye = jnp.eye(Ac.shape[0], dtype=Ac.dtype)
     g = balanced_gamma(Ac, _once(unroll))
-    return spectral_radius(small_solve(Ac - g * eye, Ac + g * eye, _once(unroll)), squarings=opts.rho_squarings)
+    return small_solve(Ac - g * eye, Ac + g * eye, _once(unroll))
+
+
+def _proven(args, X, K, opts, discrete, unroll):
+    """DARE: the Lyapunov test of the closed loop (:func:`_lyapunov_proves`); CARE: None
+    (its certificate is the estimate)."""
+    if not (discrete and opts.check_stability):
+        return None
+    A, B = args[:2]
+    return _lyapunov_proves(A - B @ K, X, _margin(opts, X.dtype), unroll)
+
+
+def _estimate_stable(args, K, opts, discrete, unroll, looped):
+    """``rho < 1 - margin`` from the eig-free estimate (looped: the compact variant)."""
+    A, B = args[:2]
+    Ac = A - B @ K
+    M = Ac if discrete else _cayley(Ac, unroll)
+    rho = _spectral_radius_looped(M, opts.rho_squarings) if looped else spectral_radius(M, squarings=opts.rho_squarings)
+    return rho < 1.0 - _margin(opts, K.dtype)
 
 
 def _finish(args, X, iters, converged, opts, discrete, unroll):
     """Newton refinement where the doubling's residual is above ``refine_tol`` (a
-    ``lax.cond``: skipped work is not done), then the certificate values (residual, rho)."""
+    ``lax.cond``: skipped work is not done), then the certificate values (residual, rho,
+    stable). DARE: ``stable`` is the Lyapunov proof, and the (looped) estimate only where
+    the proof fails; CARE: the estimate."""
     residual, K = _residual(args, X, discrete, unroll)
     if opts.newton_steps > 0:
         X, residual, K = lax.cond(residual > _refine_tol(opts, X.dtype),
                                   lambda: _refined(args, X, opts, discrete, unroll),
                                   lambda: (X, residual, K))
-    return X, iters, converged, residual, _stability(args, K, opts, discrete, unroll)
+    rho = _stability(args, K, opts, discrete, unroll)
+    proven = _proven(args, X, K, opts, discrete, unroll)
+    if not opts.check_stability:
+        stable = jnp.ones((), bool)
+    elif proven is None:
+        stable = rho < 1.0 - _margin(opts, X.dtype)
+    else:
+        stable = lax.cond(proven, lambda: jnp.ones((), bool),
+                          lambda: _estimate_stable(args, K, opts, discrete, unroll, looped=True))
+    return X, iters, converged, residual, rho, stable
 
 
 def _select(need, new, old):
@@ -503,7 +630,8 @@ def _select(need, new, old):
 
 def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
     """:func:`_finish` for a batch (leading axis): the refinement runs, for the items whose
-    residual needs it, only if some item does (a vmapped cond would run it for all)."""
+    residual needs it, only if some item does (a vmapped cond would run it for all); the
+    same for the estimate where the Lyapunov proof fails."""
     residual, K = jax.vmap(lambda a, X: _residual(a, X, discrete, unroll))(args, X)
     if opts.newton_steps > 0:
         need = residual > _refine_tol(opts, X.dtype)
@@ -514,7 +642,19 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
 
         X, residual, K = lax.cond(jnp.any(need), run, lambda: (X, residual, K))
     rho = jax.vmap(lambda a, K: _stability(a, K, opts, discrete, unroll))(args, K)
-    return X, iters, converged, residual, rho
+    if not opts.check_stability:
+        stable = jnp.ones(rho.shape, bool)
+    elif not discrete:
+        stable = rho < 1.0 - _margin(opts, X.dtype)
+    else:
+        proven = jax.vmap(lambda a, X, K: _proven(a, X, K, opts, discrete, unroll))(args, X, K)
+
+        def estimate():
+            est = jax.vmap(lambda a, K: _estimate_stable(a, K, opts, discrete, unroll, looped=True))(args, K)
+            return proven | est
+
+        stable = lax.cond(jnp.any(~proven), estimate, lambda: proven)
+    return X, iters, converged, residual, rho, stable
 
 
 def _need_fallback(X, converged):
@@ -548,9 +688,9 @@ def _nodiff_batched(*args, opts, discrete):
 
 @functools.lru_cache(maxsize=None)
 def _make_core(opts: RiccatiOptions, discrete: bool):
-    """custom_jvp core: (A, B, Q, R[, S]) -> (X, iterations, converged, residual, rho).
+    """custom_jvp core: (A, B, Q, R[, S]) -> (X, iterations, converged, residual, rho, stable).
 
-    Only X has a tangent (implicit differentiation); iterations/converged have
+    Only X has a tangent (implicit differentiation); iterations/converged/stable have
     float0 tangents, residual/rho zero tangents (certificate values, not
     differentiated, as documented).
     """
@@ -565,7 +705,7 @@ def _make_core(opts: RiccatiOptions, discrete: bool):
     @core.defjvp
     def core_jvp(primals, tangents):
         out = core(*primals)       # calling core itself: higher-order derivatives use this rule again
-        X, iters, converged, residual, rho = out
+        X, iters, converged, residual, rho, stable = out
         A, B, Q, R = primals[:4]
         dA, dB, dQ, dR = tangents[:4]
         S = primals[4] if len(primals) > 4 else None
@@ -578,7 +718,7 @@ def _make_core(opts: RiccatiOptions, discrete: bool):
         # Where the closed loop is not stable (a failed certificate) the tangent solve would
         # diverge: solve with a stable stand-in (0 / -I) so that every derivative order stays
         # finite; those tangents are zeroed below (and the outputs are masked by the caller).
-        good = valid & (rho < 1.0)
+        good = valid & stable
         Ac = jnp.where(good, Ac, jnp.zeros_like(Ac) if discrete else -jnp.eye(A.shape[0], dtype=A.dtype))
         dAc = dA - dB @ K
         F = (Ac.T @ Xs @ dAc) if discrete else (Xs @ dAc)
@@ -590,7 +730,7 @@ def _make_core(opts: RiccatiOptions, discrete: bool):
         dX = stein_linear(Ac.T, C, opts) if discrete else lyapunov_linear(Ac.T, C, opts)
         dX = jnp.where(good, dX, jnp.zeros_like(dX))
         f0 = lambda x: np.zeros(np.shape(x), dtype=jax.dtypes.float0)  # noqa: E731
-        return out, (dX, f0(iters), f0(converged), jnp.zeros_like(residual), jnp.zeros_like(rho))
+        return out, (dX, f0(iters), f0(converged), jnp.zeros_like(residual), jnp.zeros_like(rho), f0(stable))
 
     return core
 
@@ -605,12 +745,12 @@ def _solve(A, B, Q, R, E, S, options: RiccatiOptions, discrete: bool) -> Riccati
         Z = gj_solve(E, jnp.concatenate([A, B], axis=1))
         A, B = Z[:, :n], Z[:, n:]
     args = (A, B, Q, R) if S is None else (A, B, Q, R, S)
-    Y, iters, converged, residual, rho = _make_core(options, discrete)(*args)
+    Y, iters, converged, residual, rho, stable = _make_core(options, discrete)(*args)
     residual, rho = lax.stop_gradient(residual), lax.stop_gradient(rho)
     dtype = Y.dtype
     ok = converged & (residual < _residual_tol(options, dtype)) & jnp.all(jnp.isfinite(Y))
     if options.check_stability:
-        ok = ok & (rho < 1.0 - _margin(options, dtype))
+        ok = ok & stable
     # Double-where: downstream arithmetic sees a finite Y (zero) where not ok,
     # so masked outputs carry clean (zero) gradients.
     Ys = jnp.where(ok, Y, jnp.zeros_like(Y))
