@@ -134,9 +134,10 @@ class SDRE(pytree.PyTreeNode):
       fallback_K: optional (m, n) gain (leaf) or None.
       discrete: static bool; True for a discrete SDC pair (DARE).
       options: static :class:`~mpnc_jax.linalg.RiccatiOptions` of the Riccati solves.
-      weights_definite: static, computed at construction (not an argument):
-        :func:`definite_weights` of ``Q, R``. Where True the solves run with
-        ``options.fallback_newton = 0`` (see :attr:`solve_options`).
+      weights_definite: static, computed at construction and by ``replace`` (not an
+        argument): :func:`definite_weights` of ``Q, R``. Where True the solves run with
+        ``options.fallback_newton = 0`` (see :attr:`solve_options`). A ``jax.tree.map``
+        that swaps the weight leaves keeps the flag: change weights with ``replace``.
     """
 
     Q: jax.Array

@@ -46,11 +46,12 @@ class RiccatiOptions(pytree.PyTreeNode):
         DARE): Newton from the gain of a regularized problem. 0 disables it.
       residual_tol: certificate bound on the normwise relative residual; None: sqrt(eps).
       check_stability: certificate includes the closed-loop stability test. False
-        skips the spectral-radius estimate (``spectral_radius`` is then 0): an
-        *uncertified* solve, for experiments only.
+        skips it (the DARE's Lyapunov proof and the spectral-radius estimate;
+        ``spectral_radius`` is then 0): an *uncertified* solve, for experiments only.
       stability_margin: the closed loop must satisfy ``rho < 1 - margin`` (DARE:
         ``rho(A - BK)``; CARE: rho of a balanced Cayley image); None: sqrt(eps).
-      rho_squarings: normalized squarings of the eig-free spectral-radius estimate.
+      rho_squarings: normalized squarings of the eig-free spectral-radius estimate (the
+        reported ``spectral_radius``; the DARE certificate's test where its Lyapunov proof fails).
       smith_maxiter: cap on squared-Smith steps of Stein/Lyapunov solves (2^50 terms).
       cpu_chunk: vmapped batches larger than this run as ``lax.map`` over vmapped
         chunks on the CPU backend (``batching.py``); None: never chunk.

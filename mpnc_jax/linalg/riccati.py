@@ -284,8 +284,8 @@ def _lyapunov_proves(Ac: jax.Array, X: jax.Array, margin: float, method) -> jax.
     scale-free: both sides scale with X). For the DARE solution,
     ``X - Ac'XAc = Q + K'RK``, so the test passes when the stage weight of the gain is
     definite enough against X; False means "not proven" (a semidefinite ``Q + K'RK``, an
-    ill-conditioned X), not "unstable". Two products and two Cholesky factorizations,
-    against the estimate's 40 squarings."""
+    ill-conditioned X), not "unstable". Two products and one Cholesky factorization of
+    the block diagonal (LAPACK) or two eliminations, against the estimate's 40 squarings."""
     n = X.shape[0]
     eps = _eps(X.dtype)
     delta = 1.0 - (1.0 - margin) ** 2
@@ -592,13 +592,10 @@ def _proven(args, X, K, opts, discrete, unroll):
     return _lyapunov_proves(A - B @ K, X, _margin(opts, X.dtype), unroll)
 
 
-def _estimate_stable(args, K, opts, discrete, unroll, looped):
-    """``rho < 1 - margin`` from the eig-free estimate (looped: the compact variant)."""
+def _estimate_stable(args, K, opts):
+    """DARE: ``rho(A - BK) < 1 - margin`` by the looped estimate (where the proof fails)."""
     A, B = args[:2]
-    Ac = A - B @ K
-    M = Ac if discrete else _cayley(Ac, unroll)
-    rho = _spectral_radius_looped(M, opts.rho_squarings) if looped else spectral_radius(M, squarings=opts.rho_squarings)
-    return rho < 1.0 - _margin(opts, K.dtype)
+    return _spectral_radius_looped(A - B @ K, opts.rho_squarings) < 1.0 - _margin(opts, K.dtype)
 
 
 def _finish(args, X, iters, converged, opts, discrete, unroll):
@@ -619,7 +616,7 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
         stable = rho < 1.0 - _margin(opts, X.dtype)
     else:
         stable = lax.cond(proven, lambda: jnp.ones((), bool),
-                          lambda: _estimate_stable(args, K, opts, discrete, unroll, looped=True))
+                          lambda: _estimate_stable(args, K, opts))
     return X, iters, converged, residual, rho, stable
 
 
@@ -650,7 +647,7 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
         proven = jax.vmap(lambda a, X, K: _proven(a, X, K, opts, discrete, unroll))(args, X, K)
 
         def estimate():
-            est = jax.vmap(lambda a, K: _estimate_stable(a, K, opts, discrete, unroll, looped=True))(args, K)
+            est = jax.vmap(lambda a, K: _estimate_stable(a, K, opts))(args, K)
             return proven | est
 
         stable = lax.cond(jnp.any(~proven), estimate, lambda: proven)
