@@ -109,18 +109,19 @@ def _scipy_loop(fn, systems, k):
     return times
 
 
-def single_stats(n: int, m: int, batch: int, repeats: int, number: int) -> dict:
-    """``_interleaved`` statistics of ``jit(solve_dare)`` on the benchmark's first system."""
-    A, B, Q, R, _, _ = c2d_systems(batch, n, m)
+def single_stats(n: int, m: int, repeats: int, number: int) -> dict:
+    """``_interleaved`` statistics of ``jit(solve_dare)`` on the benchmark's first system
+    (:func:`c2d_systems` draws its systems in order: the first does not depend on the count)."""
+    A, B, Q, R, _, _ = c2d_systems(1, n, m)
     args1 = tuple(jnp.asarray(x[0]) for x in (A, B, Q, R))
     return _interleaved([jax.jit(solve_dare)], args1, repeats=repeats, number=number)[0]
 
 
-def _single_sync_dispatch(n: int, m: int, batch: int, repeats: int, number: int) -> dict | None:
+def _single_sync_dispatch(n: int, m: int, repeats: int, number: int) -> dict | None:
     """:func:`single_stats` in a child process with synchronous CPU dispatch (None if it failed)."""
     code = ("import json, jax; jax.config.update('jax_cpu_enable_async_dispatch', False); "
             "jax.config.update('jax_enable_x64', True); from benchmarks.riccati import single_stats; "
-            f"print(json.dumps(single_stats({n}, {m}, {batch}, {repeats}, {number})))")
+            f"print(json.dumps(single_stats({n}, {m}, {repeats}, {number})))")
     root = str(Path(__file__).resolve().parent.parent)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
     try:
@@ -170,7 +171,7 @@ def run(quick: bool = False) -> dict:
     t_batch_unc = time_fn(batched_unc, jA, jB, jQ, jR, repeats=repeats)
     t_vg1 = time_fn(vg_single, *args1, jW[0], repeats=repeats, number=number)
     t_vgb = time_fn(vg_batched, jA, jB, jQ, jR, jW, repeats=repeats)
-    t_sync = None if quick else _single_sync_dispatch(n, m, batch, repeats, number)
+    t_sync = None if quick else _single_sync_dispatch(n, m, repeats, number)
 
     # ---- accuracy / certificate on the batch
     sol = jax.jit(jax.vmap(solve_dare_certified))(jA, jB, jQ, jR)

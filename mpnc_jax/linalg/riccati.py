@@ -583,11 +583,8 @@ def _cayley(Ac, unroll):
     return small_solve(Ac - g * eye, Ac + g * eye, _once(unroll))
 
 
-def _proven(args, X, K, opts, discrete, unroll):
-    """DARE: the Lyapunov test of the closed loop (:func:`_lyapunov_proves`); CARE: None
-    (its certificate is the estimate)."""
-    if not (discrete and opts.check_stability):
-        return None
+def _proven(args, X, K, opts, unroll):
+    """DARE: the Lyapunov test of the closed loop ``A - BK`` (:func:`_lyapunov_proves`)."""
     A, B = args[:2]
     return _lyapunov_proves(A - B @ K, X, _margin(opts, X.dtype), unroll)
 
@@ -609,13 +606,12 @@ def _finish(args, X, iters, converged, opts, discrete, unroll):
                                   lambda: _refined(args, X, opts, discrete, unroll),
                                   lambda: (X, residual, K))
     rho = _stability(args, K, opts, discrete, unroll)
-    proven = _proven(args, X, K, opts, discrete, unroll)
     if not opts.check_stability:
         stable = jnp.ones((), bool)
-    elif proven is None:
+    elif not discrete:
         stable = rho < 1.0 - _margin(opts, X.dtype)
     else:
-        stable = lax.cond(proven, lambda: jnp.ones((), bool),
+        stable = lax.cond(_proven(args, X, K, opts, unroll), lambda: jnp.ones((), bool),
                           lambda: _estimate_stable(args, K, opts))
     return X, iters, converged, residual, rho, stable
 
@@ -644,7 +640,7 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
     elif not discrete:
         stable = rho < 1.0 - _margin(opts, X.dtype)
     else:
-        proven = jax.vmap(lambda a, X, K: _proven(a, X, K, opts, discrete, unroll))(args, X, K)
+        proven = jax.vmap(lambda a, X, K: _proven(a, X, K, opts, unroll))(args, X, K)
 
         def estimate():
             est = jax.vmap(lambda a, K: _estimate_stable(a, K, opts))(args, K)
