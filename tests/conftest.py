@@ -14,6 +14,7 @@ flight programs), each from scratch before (measured on five CLI/flight/notebook
 earlier run; a ``JAX_COMPILATION_CACHE_DIR`` already set is used as it is.
 """
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
@@ -58,21 +59,37 @@ def _xdist_lock_folder(tmp_path_factory):
     return tmp_path_factory.getbasetemp().parent
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _module_alone():
+    """Where a module's first ``exclusive`` test keeps its hold until the module ends."""
+    with contextlib.ExitStack() as stack:
+        yield stack
+
+
 @pytest.fixture(autouse=True)
-def _alone_if_exclusive(request):
+def _alone_if_exclusive(request, _module_alone):
     """Under pytest-xdist, run a test marked ``exclusive`` while no other test runs.
 
     The multi-process tests start JAX processes with heartbeat timeouts of a few seconds;
     beside another worker on a 2-core machine they were starved past them once
-    (``tests/xdist_lock.py``). In one process this does nothing.
+    (``tests/xdist_lock.py``). The first exclusive test of a module takes the lock alone
+    and keeps it to the module's end (its later tests run alone too), so the wait for the
+    other worker's running test is paid once per module, not once per exclusive test
+    (five waits of 10-68 s in test_distributed.py, in a run on an AMD EPYC). In one
+    process this does nothing.
     """
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
+    if not os.environ.get("PYTEST_XDIST_WORKER") or getattr(_module_alone, "held", False):
         yield
         return
     from xdist_lock import hold
 
-    with hold(request.getfixturevalue("_xdist_lock_folder"),
-              exclusive=request.node.get_closest_marker("exclusive") is not None):
+    folder = request.getfixturevalue("_xdist_lock_folder")
+    if request.node.get_closest_marker("exclusive") is not None:
+        _module_alone.enter_context(hold(folder, exclusive=True))
+        _module_alone.held = True
+        yield
+        return
+    with hold(folder, exclusive=False):
         yield
 
 
