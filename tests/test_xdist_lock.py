@@ -4,11 +4,13 @@
 contend like separate worker processes do. The orders below are forced, not timed: the
 test waits until the writer holds the turnstile before it starts the late reader.
 """
-import fcntl
 import os
 import threading
 
+import pytest
 from xdist_lock import hold
+
+fcntl = pytest.importorskip("fcntl", reason="the lock is POSIX-only (fcntl); elsewhere tests run without it")
 
 
 def _turnstile_taken(folder) -> bool:
