@@ -15,7 +15,6 @@ with the reason, and the test checks that reason (no silent failure).
 """
 import os
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
