@@ -11,7 +11,8 @@ compared against the installed python-control itself.
 Rule: every case scipy passes, we pass at scipy's own tolerance (its residual
 test, same formula) with a certified, eigenvalue-checked stabilizing solution;
 every case we refuse (``ok`` False, or a ValueError) is listed in ``REFUSED``
-with the reason, and the test checks that reason (no silent failure).
+with the reason, and the test checks that reason (no silent failure); a case whose
+outcome round-off decides is listed in ``MARGINAL_CARE``, and either outcome is checked.
 """
 import os
 
