@@ -73,7 +73,8 @@ def _scaling(B: int, steps: int, system: str) -> dict:
     from pathlib import Path
 
     root = str(Path(__file__).resolve().parents[1])
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu",
                PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run([sys.executable, "-c", _SCALING, str(B), str(steps), system], env=env, capture_output=True,
                        text=True, cwd=root)

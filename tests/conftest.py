@@ -12,6 +12,18 @@ test modules and subprocesses compile many of the same programs (the helicopter 
 flight programs), each from scratch before (measured on five CLI/flight/notebook files:
 253 s -> 214 s). Every session starts with an empty cache, so no result depends on an
 earlier run; a ``JAX_COMPILATION_CACHE_DIR`` already set is used as it is.
+
+XLA's backend (LLVM) optimization level is 0 for the whole session
+(``--xla_backend_optimization_level=0`` appended to ``XLA_FLAGS``, inherited by every
+subprocess), unless ``XLA_FLAGS`` already names that flag. The suite is bound by compile
+time, not run time (thousands of small programs, each run a few times): on a 2-core AMD
+EPYC VM three compile-heavy files (test_riccati_forward, test_quadrotor, test_mpnc_train;
+one process) took 237 s at level 0 against 321 s at XLA's default. Level 0 changes no
+operation and no algorithm, only how LLVM schedules and vectorizes the machine code, so
+results differ at round-off, which every test's tolerance already allows (the suite passes
+at both levels). Users' programs compile at XLA's default; to run the suite that way,
+``XLA_FLAGS=--xla_backend_optimization_level=3 python -m pytest`` (README, "Heavier
+checks").
 """
 import atexit
 import contextlib
@@ -25,6 +37,8 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
     atexit.register(shutil.rmtree, _JAX_CACHE, True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402  (after the cache settings, which JAX reads at import)
 import pytest  # noqa: E402

@@ -62,7 +62,8 @@ def test_one_vs_four_devices_identical(tmp_path):
     f = tmp_path / "sc.pkl"
     with open(f, "wb") as fh:
         pickle.dump(sc, fh)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")   # the session's XLA_FLAGS kept (conftest.py)
     out = subprocess.run([sys.executable, "-c", CHILD, str(f)], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT"))
