@@ -108,6 +108,7 @@ def test_levels_quick(out):
     assert saved[0]["level"] == "3"
 
 
+@pytest.mark.slow
 def test_grid_quick(out):
     from benchmarks import grid
 
@@ -177,8 +178,12 @@ def test_levels_and_grid_on_another_system(other_system, tmp_path):
     assert rep["flops_check"]["deriv_check"] == "skipped: helicopter only"
     rep = grid.run(quick=True, out=tmp_path, argv=["--system", other_system, "--hidden", "4", "--hu", "2/2",
                                                    "--phi", "on", "--epochs", "1", "--steps", "4"])
-    assert [r["status"] for r in rep["rows"]] == ["ok", "ok"]
+    assert [r["status"] for r in rep["rows"]] == ["ok", "ok"] and rep["rows"][0]["controller"] == "sdre"
     assert rep["rows"][1]["paper_cost"] == "n/a" and rep["rows"][0]["system"] == other_system
+    assert "MPNC with phi" in rep["notes"][1]
+    m = rep["rows"][1]   # the seed statistics (issue 13); SDRE has no network: one flight
+    assert m["n_seeds"] == 2 and len(m["costs"]) == 2 and " +/- " in m["entry"] and "seeds=2" in m["key"]
+    assert "n_seeds" not in rep["rows"][0]
 
 
 def test_flight_on_another_system_via_dispatcher(other_system, tmp_path, capsys):

@@ -152,12 +152,15 @@ def test_montecarlo_on_two_processes_equals_one(tmp_path):
     assert [c["process"] for c in comp] == [0, 1] and comp[0]["seconds"] > 0
 
 
-GRID = ["-m", "benchmarks", "grid", "--quick", "--system", "cartpole", "--phi", "on,off", "--hidden", "16,8"]
+# four items, three MPNC programs (each compiles twice: its timed flight and its seeds program), one
+# epoch over six samples: the job is about its processes, not its flights
+GRID = ["-m", "benchmarks", "grid", "--quick", "--system", "cartpole", "--phi", "on", "--hidden", "16,8,4",
+        "--epochs", "1", "--steps", "6"]
 
 
 @alone
 def test_grid_killed_process_fails_the_job_by_name_and_its_rows_are_not_redone(tmp_path):
-    """Items 0..4: sdre, mpnc (phi on; 16, 8), mpnc (phi off; 16, 8); process 1 flies items 1 and 3 (16 on, 16 off).
+    """Items 0..3: sdre, mpnc (phi on; hidden 16, 8, 4); process 1 flies items 1 and 3 (hidden 16 and 4).
     It is killed once its first row is in the store; process 0 fails naming it; a rerun resumes that row."""
     from mpnc_jax.distributed import free_port
 
@@ -192,5 +195,6 @@ def test_grid_killed_process_fails_the_job_by_name_and_its_rows_are_not_redone(t
     assert p.returncode == 0, p.stderr[-3000:]
     report = json.loads((out / "grid.json").read_text())
     resumed = {r["key"] for r in report["rows"] if r.get("resumed")}
-    assert before <= resumed
+    assert before <= resumed and len(report["rows"]) == 4
+    assert resumed == before   # what was missing was flown, nothing else
     assert all(r["status"] == "ok" for r in report["rows"])
