@@ -76,16 +76,13 @@ def test_carex(j):
     a, b, q = (np.asarray(x, float) for x in (a, b, q))
     r = np.atleast_2d(np.asarray(r, float))
     sol = solve_care_certified(a, b, q, r)
-    if j in MARGINAL_CARE and not bool(sol.ok):
-        assert np.all(np.isnan(sol.P)), MARGINAL_CARE[j]
+    if (j in MARGINAL_CARE and not bool(sol.ok)) or j in REFUSED_CARE:
+        why, bound = (REFUSED_CARE[j], REFUSED_MARGIN_BOUND[j]) if j in REFUSED_CARE else (MARGINAL_CARE[j],
+                                                                                          MARGINAL_BOUND)
+        # refused, for the stated reason: NaN, and scipy's own answer is marginal below the bound
+        assert not bool(sol.ok) and np.all(np.isnan(sol.P)), why
         X = sl.solve_continuous_are(a, b, q, r)
-        assert _rel_margin_ct(a, b, r, X) < MARGINAL_BOUND, MARGINAL_CARE[j]
-        return
-    if j in REFUSED_CARE:
-        assert not bool(sol.ok), REFUSED_CARE[j]
-        assert np.all(np.isnan(sol.P))
-        X = sl.solve_continuous_are(a, b, q, r)
-        assert _rel_margin_ct(a, b, r, X) < REFUSED_MARGIN_BOUND[j], REFUSED_CARE[j]
+        assert _rel_margin_ct(a, b, r, X) < bound, why
         return
     if j in REFUSED_LIKE_SCIPY:
         assert knownfailure is not None and dec is None, REFUSED_LIKE_SCIPY[j]
