@@ -378,9 +378,13 @@ class ExecutableStore:
     def compile(self, key: str, lowered, args: tuple):
         """Compile ``lowered`` (``jitted.lower(*args)``) and store the executable under ``key``.
 
-        When the entry under ``key`` holds this very program (the same lowered text, input
-        and output trees and hoisted constants: only an unrelated file changed), its
-        executable is loaded and the entry's file list renewed instead. A new program is
+        A stale entry (a loaded file changed, or the process' ``__main__`` differs) is
+        replaced by a fresh compile even when its lowered program is the same. Loading the
+        stale executable instead, after this process traced the program, broke the next
+        program's trace on jax 0.12.1 (``mpnc compare`` followed by ``python -m mpnc_jax.cli
+        compare`` on one cache: "scan body function carry input and carry output must have
+        equal types ... the layouts do not match"; jax 0.10.2 was not affected;
+        ``tests/test_executables.py``). A new program is
         compiled by XLA itself, not loaded from JAX's persistent cache: XLA:CPU cannot
         serialize again an executable it deserialized (running one fails with "Function
         ... not found"; jaxlib 0.10.2). So the compile requests an option that XLA:CPU
@@ -391,12 +395,6 @@ class ExecutableStore:
         used but not stored.
         """
         program = _program_digest(lowered)
-        entry = self._read(key)
-        if program is not None and entry is not None and entry[1] == program:
-            compiled = self._deserialize(key, entry, args)
-            if compiled is not None:
-                self._write(key, program, entry[2:])
-                return compiled
         from mpnc_jax.compile import accepted_options
 
         _listen_for_cache_hits()

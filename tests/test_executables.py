@@ -151,13 +151,12 @@ print("RESULT " + json.dumps(np.asarray(exe(fnprog.Cfg(f=fnprog.act), x)).tolist
 '''
 
 
-def test_a_stale_entry_of_the_same_program_is_reused_without_compiling(tmp_path):
+def test_a_stale_entry_of_the_same_program_is_compiled_afresh_and_replaced(tmp_path):
     """A program whose arguments hold a function (the flight programs hold the plant's feature
-    map): when only an unrelated loaded file changed, the stored executable is reused after
-    one trace, not compiled again. Its digest once named the function's memory address,
-    which differs in every process, so every stale entry was compiled afresh (alternating
-    ``mpnc`` and ``python -m mpnc_jax.cli``, whose ``__main__`` files differ, compiled the
-    flight programs every time)."""
+    map): when only an unrelated loaded file changed, the program is traced and compiled
+    again, with the same result, and the new entry is loaded by the next process. (Reusing
+    the stale executable after the trace broke the next program's trace on jax 0.12.1: the
+    test below.)"""
     (tmp_path / "fnprog.py").write_text(textwrap.dedent(FN_PROGRAM))
     (tmp_path / "driver.py").write_text(textwrap.dedent(FN_DRIVER))
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}", "STORE": str(tmp_path / "store")}
@@ -176,8 +175,8 @@ def test_a_stale_entry_of_the_same_program_is_reused_without_compiling(tmp_path)
     assert run()[:2] == (False, False)                 # loaded, untraced
     os.utime(tmp_path / "driver.py", ns=(1, 1))        # __main__ "changed": the entry is stale
     traced, compiled, y = run()
-    assert traced and not compiled and np.array_equal(x, y)
-    assert run()[:2] == (False, False)                 # renewed: loaded again
+    assert traced and compiled and np.array_equal(x, y)
+    assert run()[:2] == (False, False)                 # replaced: loaded again
 
 
 def test_a_module_of_the_same_name_from_another_file_is_not_served_the_stored_program(tmp_path):
@@ -309,6 +308,26 @@ def test_programs_with_host_callbacks_are_not_stored_and_bad_entries_are_ignored
     finally:
         C.use_executable_store(prev)
         C.clear_cache()
+
+
+def test_two_entry_points_of_the_cli_share_one_cache(tmp_path):
+    """``python -m mpnc_jax.cli`` and a script calling ``mpnc_jax.cli.main`` (as the ``mpnc``
+    console script does) have different ``__main__`` files, so each finds the other's entries
+    stale. On jax 0.12.1 the second one crashed while tracing MPNC's update ("scan body
+    function carry input and carry output must have equal types ... the layouts do not
+    match") when the store reused the stale executable of the same program; both must fly."""
+    cache = tmp_path / "cache"
+    (tmp_path / "entry.py").write_text("import sys\nfrom mpnc_jax.cli import main\nsys.exit(main())\n")
+    args = ["compare", "--system", "cartpole", "--controllers", "mpnc", "--quiet", "--cache-dir", str(cache), "--out"]
+    env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    costs = []
+    for i, head in enumerate([["-m", "mpnc_jax.cli"], [str(tmp_path / "entry.py")], ["-m", "mpnc_jax.cli"]]):
+        p = subprocess.run([sys.executable, *head, *args, str(tmp_path / f"out{i}")], capture_output=True, text=True,
+                           timeout=600, env=env)
+        assert p.returncode == 0, p.stderr[-2000:]
+        rows = json.loads((tmp_path / f"out{i}" / "compare.json").read_text())
+        costs.append([(r["controller"], r["cost"]) for r in rows])
+    assert costs[0] == costs[1] == costs[2] and costs[0][0][0] == "mpnc"   # the same program each time
 
 
 def test_the_cli_main_job_loads_its_flight_programs_from_the_store(tmp_path):
