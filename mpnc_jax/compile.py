@@ -248,7 +248,7 @@ def aot(jitted, *args, on_lowered: Callable[[], None] | None = None) -> tuple[An
         if compiled is None:
             lowered = jitted.lower(*args)
             lowered_cb()
-            compiled = lowered.compile() if skey is None else store.compile(skey, lowered, args)
+            compiled = lowered.compile() if skey is None else store.compile(skey, lowered)
         seconds = time.perf_counter() - t0
         with _AOT_LOCK:
             # keep ``jitted`` alive with its executable so that id() cannot be reused

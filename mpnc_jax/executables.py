@@ -58,7 +58,6 @@ import logging
 import os
 import pickle
 import platform
-import re
 import sys
 import tempfile
 import threading
@@ -271,25 +270,6 @@ def _initialize_cpu_kernels() -> None:
     _KERNELS_READY.append(True)
 
 
-_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
-
-
-def _program_digest(lowered) -> str | None:
-    """SHA-256 of what a lowered program computes: its text, its input and output trees
-    (static values of the results are not in the text) and its hoisted constants (JAX 0.12
-    passes large closed-over arrays as arguments, not in the text); None when the constants
-    cannot be read (then no stored executable is reused by this digest)."""
-    consts = getattr(getattr(lowered, "_lowering", None), "const_args", None)
-    if consts is None:
-        return None
-    h = hashlib.sha256(lowered.as_text().encode())
-    # the trees' text names functions in static data with their memory address, which
-    # differs in every process (a stale entry's program never matched): without it
-    h.update(_ADDRESS.sub("", f"{lowered.in_tree}\n{lowered.out_tree}").encode())
-    h.update(tree_digest([np.asarray(c) for c in consts]))
-    return h.hexdigest()
-
-
 class ExecutableStore:
     """Serialized executables under ``path``, keyed by what determines the trace (module docs)."""
 
@@ -375,7 +355,7 @@ class ExecutableStore:
             before_loading()
         return self._deserialize(key, entry, args)
 
-    def compile(self, key: str, lowered, args: tuple):
+    def compile(self, key: str, lowered):
         """Compile ``lowered`` (``jitted.lower(*args)``) and store the executable under ``key``.
 
         A stale entry (a loaded file changed, or the process' ``__main__`` differs) is
@@ -394,7 +374,6 @@ class ExecutableStore:
         store holds it instead. An executable that came from JAX's cache nonetheless is
         used but not stored.
         """
-        program = _program_digest(lowered)
         from mpnc_jax.compile import accepted_options
 
         _listen_for_cache_hits()
@@ -404,13 +383,12 @@ class ExecutableStore:
         if _HITS.count:
             _log.info("mpnc_jax: not storing executable %s (it came from JAX's persistent cache)", key)
         else:
-            self.save(key, compiled, program)
+            self.save(key, compiled)
         return compiled
 
-    def save(self, key: str, compiled, program: str | None = None) -> None:
-        """Store ``compiled`` under ``key`` (``program``: :func:`_program_digest` of its
-        lowering, None when unknown); a program that cannot be serialized, or a directory
-        that cannot be written, is skipped (logged at INFO)."""
+    def save(self, key: str, compiled) -> None:
+        """Store ``compiled`` under ``key``; a program that cannot be serialized, or a
+        directory that cannot be written, is skipped (logged at INFO)."""
         from jax.experimental import serialize_executable
 
         try:
@@ -423,14 +401,16 @@ class ExecutableStore:
         except Exception as err:  # noqa: BLE001 - storing is an optimization only
             _log.info("mpnc_jax: not storing executable %s (%s)", key, err)
             return
-        self._write(key, program, serialized)
+        self._write(key, serialized)
 
-    def _write(self, key: str, program: str | None, serialized) -> None:
+    def _write(self, key: str, serialized) -> None:
         path = os.path.join(self.path, key)
         tmp = None
         try:
             blob, in_tree, out_tree = serialized
-            entry = pickle.dumps((_FORMAT, _loaded_sources(), program, hashlib.sha256(blob).hexdigest(),
+            # the third field once held a digest of the lowered program (read by nothing now,
+            # kept as None so that the format, and entries written before, stay as they are)
+            entry = pickle.dumps((_FORMAT, _loaded_sources(), None, hashlib.sha256(blob).hexdigest(),
                                   blob, in_tree, out_tree))
             os.makedirs(self.path, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f"{key}.", suffix=".tmp", dir=self.path)
