@@ -657,19 +657,65 @@ def test_certificate_uses_the_estimate_where_the_proof_fails():
     assert not all(proofs), "no item exercised the estimate"
 
 
-def test_programs_that_do_not_read_the_estimate_leave_it_out():
+def test_care_certificate_proves_stability_on_the_cayley_image():
+    """The CARE certificate's proof: with X from scipy (an independent solve), the balanced
+    Cayley image C of the closed loop has X as Lyapunov function,
+    X - C'XC = 2g (Ac - gI)^-T (Q + K'RK) (Ac - gI)^-1, and the proof passes on every
+    definite-weight item of the random and stiff classes, single and batched; where Q = 0
+    (X = 0) it proves nothing and the estimate certifies, as scipy solves it."""
+    from mpnc_jax.linalg.lyapunov import balanced_gamma
+    from mpnc_jax.linalg.riccati import _cayley, _lyapunov_proves
+
+    margin = float(np.sqrt(np.finfo(float).eps))
+    cayley = jax.jit(lambda Ac: _cayley(Ac, "lu"))
+    proves = jax.jit(lambda C, X: _lyapunov_proves(C, X, margin, "lu"))
+    for kind, seed in (("random", 31), ("stiff", 32)):
+        A, B, Q, R = batch(care_system, kind, seed, 6, 2, count=8)
+        batched = _vcare(A, B, Q, R)
+        for i in range(len(A)):
+            X = sl.solve_continuous_are(A[i], B[i], Q[i], R[i])
+            K = np.linalg.solve(R[i], B[i].T @ X)
+            Ac = A[i] - B[i] @ K
+            g = float(balanced_gamma(jnp.asarray(Ac)))
+            C = np.asarray(cayley(jnp.asarray(Ac)))
+            np.testing.assert_allclose(C, np.linalg.solve(Ac - g * np.eye(6), Ac + g * np.eye(6)), rtol=1e-9, atol=1e-12)
+            Mi = np.linalg.inv(Ac - g * np.eye(6))
+            np.testing.assert_allclose(X - C.T @ X @ C, 2 * g * Mi.T @ (Q[i] + K.T @ R[i] @ K) @ Mi,
+                                       rtol=1e-7, atol=1e-9 * np.linalg.norm(X))
+            assert np.max(np.abs(np.linalg.eigvals(C))) < 1.0 - margin
+            assert bool(proves(C, X)), (kind, i)
+            single = solve_care_certified(A[i], B[i], Q[i], R[i])
+            assert bool(single.ok) and bool(batched.ok[i]), (kind, i)
+    # Q = 0 with a stable A: X = 0, K = 0; the proof fails, the estimate certifies.
+    A0 = np.diag([-1.0, -0.5, -2.0]) + np.diag([0.3, 0.2], 1)
+    B0 = np.eye(3)[:, :2] + 0.1
+    assert not bool(proves(cayley(jnp.asarray(A0)), np.zeros((3, 3))))
+    for sol in (solve_care_certified(A0, B0, np.zeros((3, 3)), np.eye(2)),
+                jax.tree.map(lambda a: a[1], _vcare(np.stack([A0 - 0.1 * np.eye(3), A0]), np.stack([B0, B0]),
+                                                    np.stack([np.eye(3), np.zeros((3, 3))]),
+                                                    np.stack([np.eye(2), np.eye(2)])))):
+        assert bool(sol.ok)
+        np.testing.assert_allclose(sol.P, np.zeros((3, 3)), atol=1e-12)
+
+
+@pytest.mark.parametrize("care", [False, True], ids=["dare", "care"])
+def test_programs_that_do_not_read_the_estimate_leave_it_out(care):
     """The unrolled spectral-radius estimate is only reported: a program that uses P or K
-    (the SDRE, the flights) compiles without its ~40 squarings (XLA's dead-code pass), and
-    its certificate is the Lyapunov proof."""
+    (the SDRE, the flights, ``lqr``) compiles without its ~40 squarings (XLA's dead-code
+    pass), and its certificate is the Lyapunov proof. For the CARE this holds since the
+    proof judges its Cayley image (before, its certificate read the estimate)."""
     n, m = 6, 2
     A, B, Q, R = _good(n, m)
+    solve = solve_care_certified if care else solve_dare_certified
+    if care:
+        A = A - 1.5 * np.eye(n)
 
     def flops(f):
         ca = jax.jit(f).lower(A, B, Q, R).compile().cost_analysis()
         return float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
 
-    without = flops(lambda *a: solve_dare_certified(*a).K)
-    with_rho = flops(lambda *a: (lambda s: (s.K, s.spectral_radius))(solve_dare_certified(*a)))
+    without = flops(lambda *a: solve(*a).K)
+    with_rho = flops(lambda *a: (lambda s: (s.K, s.spectral_radius))(solve(*a)))
     squarings = 40 * 2 * n ** 3
     assert with_rho - without > 0.5 * squarings, (without, with_rho)
 

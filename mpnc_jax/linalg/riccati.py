@@ -71,7 +71,10 @@ Cholesky factorization (unbatched: LAPACK ``potrf``; batched: an unrolled
 elimination, no LAPACK call). Where it proves nothing (a semidefinite
 ``Q + K'RK``, e.g. ``Q = 0``), the spectral-radius estimate decides, in a
 ``lax.cond`` (a batch runs it for its items only if some item needs it).
-For the CARE the estimate always decides.
+The CARE is judged the same way on the balanced Cayley image ``C`` of its closed loop
+(below): ``Ac'X + XAc = -(Q + K'RK)`` makes the solution a Lyapunov function of ``C``
+too, ``X - C'XC = 2g (Ac - gI)^-T (Q + K'RK) (Ac - gI)^-1``, so the same proof bounds
+``rho(C) < 1 - margin``, with the estimate where it proves nothing.
 
 ``spectral_radius`` (reported) is ``rho(E^-1 (A - BK))`` for the DARE (scale-free:
 the unit circle), estimated eig-free by ``options.rho_squarings`` normalized
@@ -150,7 +153,7 @@ class RiccatiSolution(NamedTuple):
       residual: () normwise relative residual of the returned (unmasked) iterate.
       spectral_radius: () ``rho(E^-1(A - BK))`` (DARE) or ``rho`` of its balanced
         Cayley image (CARE), the eig-free estimate; 0 where ``options.check_stability``
-        is False. Reported only: the DARE certificate proves stability by the Lyapunov
+        is False. Reported only: the certificate proves stability by the Lyapunov
         test first (module docstring).
       iterations: () int, doubling iterations taken (plus fallback Newton iterations).
       ok: () bool certificate.
@@ -564,17 +567,12 @@ def _refined(args, X, opts, discrete, unroll):
     return X, residual, K
 
 
-def _stability(args, K, opts, discrete, unroll):
-    """The certificate's reported stability value of the gain ``K``: rho(A - BK) (DARE),
-    rho of the balanced Cayley image (CARE); 0 where ``opts.check_stability`` is False.
-    Unrolled squarings; a program that does not read it drops it (XLA's dead-code pass)."""
+def _certified_matrix(args, K, discrete, unroll):
+    """The matrix whose spectral radius the certificate bounds: DARE ``Ac = A - BK``; CARE
+    the balanced Cayley image ``(Ac - gI)^-1 (Ac + gI)`` (``rho < 1`` iff ``Re eig(Ac) < 0``)."""
     A, B = args[:2]
     Ac = A - B @ K
-    if not opts.check_stability:
-        return jnp.zeros((), A.dtype)
-    if discrete:
-        return spectral_radius(Ac, squarings=opts.rho_squarings)
-    return spectral_radius(_cayley(Ac, unroll), squarings=opts.rho_squarings)
+    return Ac if discrete else _cayley(Ac, unroll)
 
 
 def _cayley(Ac, unroll):
@@ -583,36 +581,38 @@ def _cayley(Ac, unroll):
     return small_solve(Ac - g * eye, Ac + g * eye, _once(unroll))
 
 
-def _proven(args, X, K, opts, unroll):
-    """DARE: the Lyapunov test of the closed loop ``A - BK`` (:func:`_lyapunov_proves`)."""
-    A, B = args[:2]
-    return _lyapunov_proves(A - B @ K, X, _margin(opts, X.dtype), unroll)
+def _stability(args, K, X, opts, discrete, unroll):
+    """``(rho, stable)``: the certified matrix ``M`` of the gain ``K``
+    (:func:`_certified_matrix`) judged with the solution ``X`` as Lyapunov function.
 
-
-def _estimate_stable(args, K, opts):
-    """DARE: ``rho(A - BK) < 1 - margin`` by the looped estimate (where the proof fails)."""
-    A, B = args[:2]
-    return _spectral_radius_looped(A - B @ K, opts.rho_squarings) < 1.0 - _margin(opts, K.dtype)
+    ``rho`` is the reported estimate (unrolled squarings; a program that does not read it
+    drops them, XLA's dead-code pass); 0 where ``opts.check_stability`` is False.
+    ``stable`` is the Lyapunov proof (:func:`_lyapunov_proves`), and the looped estimate
+    only where the proof fails (a ``lax.cond``). The proof holds for both equations:
+    DARE ``X - Ac'XAc = W``; CARE ``Ac'X + XAc = -W`` gives, for the Cayley image ``C``,
+    ``X - C'XC = 2g (Ac - gI)^-T W (Ac - gI)^-1``, with ``W = Q + K'RK`` (``- SK - K'S'``).
+    """
+    if not opts.check_stability:
+        return jnp.zeros((), X.dtype), jnp.ones((), bool)
+    M = _certified_matrix(args, K, discrete, unroll)
+    rho = spectral_radius(M, squarings=opts.rho_squarings)
+    bound = 1.0 - _margin(opts, M.dtype)
+    stable = lax.cond(_lyapunov_proves(M, X, _margin(opts, X.dtype), unroll), lambda: jnp.ones((), bool),
+                      lambda: _spectral_radius_looped(M, opts.rho_squarings) < bound)
+    return rho, stable
 
 
 def _finish(args, X, iters, converged, opts, discrete, unroll):
     """Newton refinement where the doubling's residual is above ``refine_tol`` (a
     ``lax.cond``: skipped work is not done), then the certificate values (residual, rho,
-    stable). DARE: ``stable`` is the Lyapunov proof, and the (looped) estimate only where
-    the proof fails; CARE: the estimate."""
+    stable): ``stable`` is the Lyapunov proof, and the (looped) estimate only where the
+    proof fails (:func:`_stability`)."""
     residual, K = _residual(args, X, discrete, unroll)
     if opts.newton_steps > 0:
         X, residual, K = lax.cond(residual > _refine_tol(opts, X.dtype),
                                   lambda: _refined(args, X, opts, discrete, unroll),
                                   lambda: (X, residual, K))
-    rho = _stability(args, K, opts, discrete, unroll)
-    if not opts.check_stability:
-        stable = jnp.ones((), bool)
-    elif not discrete:
-        stable = rho < 1.0 - _margin(opts, X.dtype)
-    else:
-        stable = lax.cond(_proven(args, X, K, opts, unroll), lambda: jnp.ones((), bool),
-                          lambda: _estimate_stable(args, K, opts))
+    rho, stable = _stability(args, K, X, opts, discrete, unroll)
     return X, iters, converged, residual, rho, stable
 
 
@@ -634,16 +634,16 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
             return _select(need, (Xr, rr, Kr), (X, residual, K))
 
         X, residual, K = lax.cond(jnp.any(need), run, lambda: (X, residual, K))
-    rho = jax.vmap(lambda a, K: _stability(a, K, opts, discrete, unroll))(args, K)
     if not opts.check_stability:
-        stable = jnp.ones(rho.shape, bool)
-    elif not discrete:
-        stable = rho < 1.0 - _margin(opts, X.dtype)
+        rho, stable = jnp.zeros(residual.shape, X.dtype), jnp.ones(residual.shape, bool)
     else:
-        proven = jax.vmap(lambda a, X, K: _proven(a, X, K, opts, unroll))(args, X, K)
+        M = jax.vmap(lambda a, K: _certified_matrix(a, K, discrete, unroll))(args, K)
+        rho = jax.vmap(lambda M: spectral_radius(M, squarings=opts.rho_squarings))(M)
+        proven = jax.vmap(lambda M, X: _lyapunov_proves(M, X, _margin(opts, X.dtype), unroll))(M, X)
 
         def estimate():
-            est = jax.vmap(lambda a, K: _estimate_stable(a, K, opts))(args, K)
+            bound = 1.0 - _margin(opts, X.dtype)
+            est = jax.vmap(lambda M: _spectral_radius_looped(M, opts.rho_squarings) < bound)(M)
             return proven | est
 
         stable = lax.cond(jnp.any(~proven), estimate, lambda: proven)
