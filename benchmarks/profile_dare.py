@@ -132,8 +132,11 @@ def main(batch: int = 64, single: bool = False) -> dict:
             err = float(jnp.max(jnp.linalg.norm(Pw - P, axis=(1, 2)) / jnp.linalg.norm(P, axis=(1, 2))))
             out[name + " max rel error"] = err
             parts.append((f"{name} (max rel err {err:.1e})", fn, (Phi, Gam, P_prev)))
-    its = jax.jit(jax.vmap(jax.vmap(lambda A, B: solve_dare_certified(A, B, Q, R).iterations)))(
-        Phi[:, None] if single else Phi, Gam[:, None] if single else Gam)
+    # Q and R are arguments, not constants of the program: with them as constants XLA tried to
+    # constant-fold R's elimination broadcast over all (450, 64) items ("Constant folding an
+    # instruction is taking > 1s").
+    its = jax.jit(lambda Phi, Gam, Q, R: jax.vmap(jax.vmap(lambda A, B: solve_dare_certified(A, B, Q, R).iterations))(
+        Phi, Gam))(Phi[:, None] if single else Phi, Gam[:, None] if single else Gam, Q, R)
     out["doubling_iterations_median"] = float(jnp.median(its))
     print(f"{'single' if single else f'batch {batch}'} x {T} samples; doubling iterations median "
           f"{out['doubling_iterations_median']:.0f}; Lyapunov certificate passes on every sample: "
