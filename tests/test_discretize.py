@@ -1,4 +1,4 @@
-"""LAPACK-free expm and zero-order hold against scipy."""
+"""expm (no batched LAPACK call) and zero-order hold against scipy."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,3 +128,22 @@ def test_expm_wide_batch_takes_the_chunked_path():
     for M, e in zip(Ms, E):
         ref = sl.expm(M)
         assert np.linalg.norm(e - ref) <= 1e-12 * np.linalg.norm(ref) * max(1.0, np.linalg.norm(M, 1))
+
+
+def test_unbatched_expm_solves_by_lu_and_vmapped_never_holds_lapack():
+    """An unbatched expm solves its Pade system by LAPACK LU (``lu_unbatched``); vmapped ones,
+    and every derivative (the Frechet recurrence), use the pure-jnp elimination. Both agree
+    with scipy, and with each other to round-off, on the helicopter's 16 x 16 size."""
+    rng = np.random.default_rng(11)
+    Ms = rng.normal(size=(6, 16, 16)) * np.array([1e-3, 0.05, 0.3, 1.0, 4.0, 20.0])[:, None, None]
+    assert "lapack_dgetrf" in jax.jit(expm).lower(Ms[0]).as_text().lower()
+    for text in (jax.jit(jax.vmap(expm)).lower(Ms).as_text(),
+                 jax.jit(jax.jacfwd(expm)).lower(Ms[0]).as_text(),
+                 jax.jit(jax.grad(lambda M: jnp.sum(expm(M)))).lower(Ms[0]).as_text()):
+        assert "lapack" not in text.lower()
+    batched = np.asarray(_vexpm(Ms))
+    for M, b in zip(Ms, batched):
+        e = np.asarray(expm(M))
+        ref = sl.expm(M)
+        assert np.linalg.norm(e - ref) <= 1e-12 * np.linalg.norm(ref)
+        assert np.linalg.norm(e - b) <= 1e-12 * np.linalg.norm(ref)

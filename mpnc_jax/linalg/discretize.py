@@ -1,10 +1,15 @@
-"""Zero-order-hold discretization and a LAPACK-free matrix exponential.
+"""Zero-order-hold discretization and a matrix exponential with no batched LAPACK call.
 
 ``jax.scipy.linalg.expm`` solves its Pade system with ``jnp.linalg.solve``
 (LAPACK ``getrf`` on CPU), which can deadlock on a 2-thread CPU when vmapped
 beside another batched LU (see :mod:`mpnc_jax.linalg.solve`). :func:`expm` here
 is the same algorithm family (Higham 2005 scaling and squaring with the
-degree-13 Pade approximant) with the Pade system solved by ``gj_solve``. The
+degree-13 Pade approximant). Its Pade system is solved the way the Riccati solvers
+solve theirs: an unbatched call uses LAPACK LU (``RiccatiOptions.lu_unbatched`` of
+the default options; on jax 0.10.2 a looped elimination of the 16 x 16 system took
+about 2.8 times as long), and the batching rule of its ``custom_vmap``
+(:func:`~mpnc_jax.linalg.batching.cpu_chunked`) runs ``gj_solve`` instead, so a
+vmapped program never holds a batched ``getrf``. The
 number of squarings is data dependent: the forward pass runs exactly those
 squarings in a ``while_loop``; a ``custom_jvp`` gives the Frechet derivative by
 the same recurrence over a fixed-length masked loop, so ``grad`` works too.
@@ -22,7 +27,7 @@ from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS
-from mpnc_jax.linalg.solve import gj_solve
+from mpnc_jax.linalg.solve import small_solve
 from mpnc_jax.pytree import is_concrete
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
@@ -38,7 +43,9 @@ _B13 = (
 )
 
 
-def _pade13(A: jax.Array, unroll: bool = False) -> jax.Array:
+def _pade13(A: jax.Array, unroll=False) -> jax.Array:
+    """Degree-13 Pade approximant of ``exp(A)``; ``unroll``: the ``small_solve`` method of
+    its linear system (``"lu"`` only in unbatched programs)."""
     b = _B13
     eye = jnp.eye(A.shape[0], dtype=A.dtype)
     A2 = A @ A
@@ -47,7 +54,7 @@ def _pade13(A: jax.Array, unroll: bool = False) -> jax.Array:
     U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2)
              + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
     V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
-    return gj_solve(V - U, V + U, unroll=unroll)
+    return small_solve(V - U, V + U, unroll)
 
 
 def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
@@ -57,7 +64,7 @@ def _scaling(A: jax.Array, max_squarings: int) -> jax.Array:
     return jnp.clip(s, 0, max_squarings + 1).astype(jnp.int32)
 
 
-def _expm_primal(A: jax.Array, max_squarings: int, unroll: bool = False) -> jax.Array:
+def _expm_primal(A: jax.Array, max_squarings: int, unroll=False) -> jax.Array:
     """Exactly ``s`` squarings in a ``while_loop`` (no work for the unused ones)."""
     s = _scaling(A, max_squarings)
     R = _pade13(A / (2.0 ** s).astype(A.dtype), unroll)
@@ -69,16 +76,18 @@ def _expm_primal(A: jax.Array, max_squarings: int, unroll: bool = False) -> jax.
 @functools.lru_cache(maxsize=None)
 def _expm_chunked(max_squarings: int):
     """:func:`_expm_primal` at a fixed cap with the chunked CPU vmap rule (``batching.py``):
-    under ``vmap`` its Pade solve is traced unrolled (about twice as fast in batches;
-    ``benchmarks/RESULTS.md``, session 3)."""
+    unbatched, its Pade solve is LAPACK LU; under ``vmap`` it is ``gj_solve``, traced
+    unrolled (about twice as fast in batches; ``benchmarks/RESULTS.md``, session 3)."""
     opts = DEFAULT_OPTIONS
+
+    def single(A):
+        return _expm_primal(A, max_squarings, unroll=opts.solver_for(A.shape[-1], batched=False))
 
     def batched(A):
         unroll = opts.unroll_for(A.shape[-1], batched=True)
         return jax.vmap(functools.partial(_expm_primal, max_squarings=max_squarings, unroll=unroll))(A)
 
-    return cpu_chunked(functools.partial(_expm_primal, max_squarings=max_squarings),
-                       chunk=opts.cpu_chunk, batched_fun=batched)
+    return cpu_chunked(single, chunk=opts.cpu_chunk, batched_fun=batched)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
@@ -114,7 +123,7 @@ def _expm_jvp(max_squarings, primals, tangents):
 
 @functools.partial(jax.jit, static_argnames=("max_squarings",))
 def expm(A: jax.Array, *, max_squarings: int = MAX_SQUARINGS) -> jax.Array:
-    """Matrix exponential of a square (n, n) matrix, no LAPACK.
+    """Matrix exponential of a square (n, n) matrix (no batched LAPACK call: module docstring).
 
     Args:
       A: (n, n) real matrix.
