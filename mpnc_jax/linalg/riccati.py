@@ -581,6 +581,16 @@ def _cayley(Ac, unroll):
     return small_solve(Ac - g * eye, Ac + g * eye, _once(unroll))
 
 
+def _proven(M, X, opts, unroll):
+    """The Lyapunov proof of ``rho(M) < 1 - margin`` with ``X`` (:func:`_lyapunov_proves`)."""
+    return _lyapunov_proves(M, X, _margin(opts, X.dtype), unroll)
+
+
+def _estimate_stable(M, opts):
+    """``rho(M) < 1 - margin`` by the looped estimate (where the proof fails)."""
+    return _spectral_radius_looped(M, opts.rho_squarings) < 1.0 - _margin(opts, M.dtype)
+
+
 def _stability(args, K, X, opts, discrete, unroll):
     """``(rho, stable)``: the certified matrix ``M`` of the gain ``K``
     (:func:`_certified_matrix`) judged with the solution ``X`` as Lyapunov function.
@@ -596,9 +606,7 @@ def _stability(args, K, X, opts, discrete, unroll):
         return jnp.zeros((), X.dtype), jnp.ones((), bool)
     M = _certified_matrix(args, K, discrete, unroll)
     rho = spectral_radius(M, squarings=opts.rho_squarings)
-    bound = 1.0 - _margin(opts, M.dtype)
-    stable = lax.cond(_lyapunov_proves(M, X, _margin(opts, X.dtype), unroll), lambda: jnp.ones((), bool),
-                      lambda: _spectral_radius_looped(M, opts.rho_squarings) < bound)
+    stable = lax.cond(_proven(M, X, opts, unroll), lambda: jnp.ones((), bool), lambda: _estimate_stable(M, opts))
     return rho, stable
 
 
@@ -639,12 +647,10 @@ def _finish_batched(args, X, iters, converged, opts, discrete, unroll):
     else:
         M = jax.vmap(lambda a, K: _certified_matrix(a, K, discrete, unroll))(args, K)
         rho = jax.vmap(lambda M: spectral_radius(M, squarings=opts.rho_squarings))(M)
-        proven = jax.vmap(lambda M, X: _lyapunov_proves(M, X, _margin(opts, X.dtype), unroll))(M, X)
+        proven = jax.vmap(lambda M, X: _proven(M, X, opts, unroll))(M, X)
 
         def estimate():
-            bound = 1.0 - _margin(opts, X.dtype)
-            est = jax.vmap(lambda M: _spectral_radius_looped(M, opts.rho_squarings) < bound)(M)
-            return proven | est
+            return proven | jax.vmap(lambda M: _estimate_stable(M, opts))(M)
 
         stable = lax.cond(jnp.any(~proven), estimate, lambda: proven)
     return X, iters, converged, residual, rho, stable
