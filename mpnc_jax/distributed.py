@@ -299,13 +299,25 @@ def barrier(name: str) -> None:
 
 # --- heartbeat (child side) ----------------------------------------------------------------
 _HB_STARTED = False
+#: Set at exit (:func:`stop_client_calls`): the heartbeat and watchdog threads make no more
+#: coordination-service calls. Each call is made holding ``_CALLS``.
+_STOP = threading.Event()
+_CALLS = threading.Lock()
+
+
+def _call(fn, *args):
+    """``fn(*args)`` (a coordination-service call) unless the process is leaving; None then."""
+    with _CALLS:
+        return None if _STOP.is_set() else fn(*args)
 
 
 def start_heartbeat(kv: bool = False) -> None:
     """A daemon thread that beats every second: touches ``$MPNC_HEARTBEAT_FILE`` (when a
     supervisor set it) and, in a ``jax.distributed`` job (``kv``), increments this
     process's counter ``mpnc_jax/alive/<id>`` in the coordination service (:func:`fetch`
-    watches it). A stopped or hung process stops beating."""
+    watches it). A stopped or hung process stops beating. The file keeps being touched
+    until the process ends (a finished process may wait in JAX's shutdown for slower ones);
+    the counter stops at exit (:func:`stop_client_calls`)."""
     global _HB_STARTED
     path = os.environ.get(HEARTBEAT_ENV)
     if (not path and not kv) or _HB_STARTED:
@@ -323,7 +335,7 @@ def start_heartbeat(kv: bool = False) -> None:
                     pass
             if client is not None:
                 try:
-                    client.key_value_increment(key, 1)
+                    _call(client.key_value_increment, key, 1)
                 except Exception:  # noqa: BLE001 - the service is gone: the job is ending
                     pass
             time.sleep(_HEARTBEAT_EVERY)
@@ -340,27 +352,57 @@ def _start_watchdog(label: str, code: int) -> None:
     import atexit
 
     c, me, n = _client(), process_index(), process_count()
-    atexit.register(_mark_done, c, me)   # runs before JAX's own shutdown (registered earlier)
+    atexit.register(_leave, c, me)   # runs before JAX's own shutdown (registered earlier)
     timeout = _TIMEOUT
 
+    def check(seen):
+        for q in list(seen):
+            if _is_done(c, q):
+                del seen[q]
+                continue
+            count, since = seen[q]
+            now_count, now = _alive_count(c, q), time.monotonic()
+            if now_count != count:
+                seen[q] = (now_count, now)
+            elif now - since > timeout and not _is_done(c, q):
+                fail(label, ProcessFailure(
+                    f"process {q} of {n} sent no heartbeat for {now - since:.0f} s (dead or hung; "
+                    f"--process-timeout {timeout:g}) while process {me} was still working"), code)
+
     def watch():
-        seen = {q: (_alive_count(c, q), time.monotonic()) for q in range(n) if q != me}
+        with _CALLS:
+            if _STOP.is_set():
+                return
+            seen = {q: (_alive_count(c, q), time.monotonic()) for q in range(n) if q != me}
         while seen:
             time.sleep(_HEARTBEAT_EVERY)
-            for q in list(seen):
-                if _is_done(c, q):
-                    del seen[q]
-                    continue
-                count, since = seen[q]
-                now_count, now = _alive_count(c, q), time.monotonic()
-                if now_count != count:
-                    seen[q] = (now_count, now)
-                elif now - since > timeout and not _is_done(c, q):
-                    fail(label, ProcessFailure(
-                        f"process {q} of {n} sent no heartbeat for {now - since:.0f} s (dead or hung; "
-                        f"--process-timeout {timeout:g}) while process {me} was still working"), code)
+            with _CALLS:
+                if _STOP.is_set():
+                    return
+                check(seen)
 
     threading.Thread(target=watch, name="mpnc-watchdog", daemon=True).start()
+
+
+def stop_client_calls(timeout: float = 10.0) -> bool:
+    """Make the heartbeat and watchdog threads stop calling the coordination service, and
+    wait (up to ``timeout`` s) until the call in flight, if any, has returned. True if it has.
+
+    Called at exit, before JAX's shutdown. A daemon thread still inside a client call when
+    the interpreter finalizes is ended by ``pthread_exit`` as it comes back to Python; that
+    unwind through the client's C++ frames aborts the process ("terminate called after
+    throwing an instance of ''", SIGABRT) after all its work is done.
+    """
+    _STOP.set()
+    if _CALLS.acquire(timeout=timeout):
+        _CALLS.release()
+        return True
+    return False
+
+
+def _leave(c, me: int) -> None:
+    stop_client_calls()
+    _mark_done(c, me)
 
 
 def _mark_done(c, me: int) -> None:

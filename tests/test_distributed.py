@@ -114,6 +114,42 @@ def test_launcher_names_a_hung_process(tmp_path):
 
 
 # --- real jax.distributed jobs --------------------------------------------------------------
+LEAVE = textwrap.dedent("""
+    import sys, time
+    from types import SimpleNamespace
+    from mpnc_jax import distributed
+    distributed._HEARTBEAT_EVERY = 0.0   # the threads are nearly always inside a client call
+    arg = lambda name: sys.argv[sys.argv.index(name) + 1]
+    s = distributed.settings_from_args(SimpleNamespace(
+        coordinator=arg("--coordinator"), num_processes=int(arg("--num-processes")),
+        process_id=int(arg("--process-id")), local_processes=None, process_timeout=float(arg("--process-timeout"))))
+    distributed.initialize(s, label="job")
+    distributed.barrier("work done")
+    if distributed.process_index() == 1:
+        time.sleep(12.0)   # process 0 waits in JAX's shutdown meanwhile, longer than --process-timeout
+""")
+
+
+@alone
+def test_a_finished_process_leaves_cleanly_and_is_not_taken_for_hung(tmp_path):
+    """Exit with the heartbeat and watchdog threads busy in coordination-service calls.
+
+    Before stop_client_calls, a thread inside a call at interpreter finalization aborted the
+    process after its work was done (CI: "terminate called after throwing an instance of ''",
+    SIGABRT on 3.11; SIGSEGV on 3.13): 6 of 6 runs of this job on 3.11, 4 of 4 on 3.13.
+    Process 0 then waits 12 s in JAX's shutdown for process 1, longer than the 8 s process
+    timeout: its heartbeat file must keep moving, or the supervisor would call it hung. (The
+    timeout also covers start-up, until the first beat: importing JAX took over 2 s here.)
+    """
+    script = tmp_path / "leave.py"
+    script.write_text(LEAVE)
+    code = ("import sys; from mpnc_jax import distributed; "
+            f"sys.exit(distributed.launch_local(2, [{str(script)!r}], label='job', process_timeout=8))")
+    p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "terminate called" not in p.stderr and "error" not in p.stderr, p.stderr[-3000:]
+
+
 N, CHUNK, STEPS = 4, 2, 20
 
 
