@@ -13,7 +13,6 @@ import textwrap
 import time
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from mpnc_jax import distributed

@@ -158,3 +158,30 @@ def test_hover_plant_runs_work_ahead_while_trimming_only_on_a_cache_miss_and_the
     assert len(ran) == 1
     # programs compiled ahead on the placeholder are the real plant's (same structure, shapes, dtypes)
     assert mcompile._aot_key(None, (placeholder_plant(),)) == mcompile._aot_key(None, (real,))
+
+
+AHEAD_THEN_FAIL = """
+import sys, jax, jax.numpy as jnp
+from jax import lax
+import mpnc_jax
+from mpnc_jax.systems.helicopter import plant as hp
+mpnc_jax.enable_x64()
+spin = jax.jit(lambda x: lax.fori_loop(0, 100_000_000, lambda i, y: jnp.sin(y) + 1e-9, x))
+spin(0.0).block_until_ready()   # compiled here; the ahead work only runs it (seconds, inside XLA)
+def failing_trim(*args, **kw):
+    raise SystemExit(3)         # the trim fails at once, while the ahead work runs
+hp.trim = failing_trim
+hp.hover_plant(while_trimming=lambda: spin(1.0).block_until_ready())
+"""
+
+
+def test_a_failing_trim_exits_with_its_own_status_while_work_ahead_runs(tmp_path):
+    """The ahead thread is inside a JAX call when the trim fails: the process still exits 3.
+
+    As a daemon thread it aborted the interpreter's finalization (SIGABRT, exit -6 / 134).
+    """
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", AHEAD_THEN_FAIL], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 3, (p.returncode, p.stderr[-2000:])

@@ -129,10 +129,13 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
     ``cache_dir``: optional directory where the trim and the linearization are kept
     (``helicopter-hover-<key>.npz``, keyed by the parameters, the altitude and the code and
     JAX versions); a later call with the same key loads them, bit for bit, instead of
-    trimming again. ``while_trimming``: optional callable run in a daemon thread while
+    trimming again. ``while_trimming``: optional callable run in a thread of its own while
     the trim runs (not on a cache hit), e.g. compiling later set-up programs ahead on
     placeholder values (:func:`placeholder_plant`); its errors are ignored (the
-    foreground work that needs it reports them).
+    foreground work that needs it reports them). The interpreter waits for it at exit: it
+    is not a daemon thread, since one inside a JAX call when the interpreter finalizes
+    aborts the process (SIGABRT), which would replace the exit status of, e.g., a trim
+    that failed.
     """
     import os
 
@@ -159,7 +162,7 @@ def hover_plant(params: HelicopterParams | None = None, altitude_ft: float = 100
             except Exception:  # noqa: BLE001 - the foreground design reports any real error
                 pass
 
-        threading.Thread(target=ahead, name="mpnc_jax ahead of trim", daemon=True).start()
+        threading.Thread(target=ahead, name="mpnc_jax ahead of trim", daemon=False).start()
     tr = trim(params, 0.0, altitude_ft, status=status)
     if not bool(tr.converged):
         raise RuntimeError(f"hover trim did not converge (residual {float(tr.residual_norm):.3e})")
