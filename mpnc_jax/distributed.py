@@ -306,7 +306,7 @@ _CALLS = threading.Lock()
 
 
 def _call(fn, *args):
-    """``fn(*args)`` (a coordination-service call) unless the process is leaving; None then."""
+    """``fn(*args)`` (coordination-service calls) unless the process is leaving; None then."""
     with _CALLS:
         return None if _STOP.is_set() else fn(*args)
 
@@ -370,23 +370,17 @@ def _start_watchdog(label: str, code: int) -> None:
                     f"--process-timeout {timeout:g}) while process {me} was still working"), code)
 
     def watch():
-        with _CALLS:
-            if _STOP.is_set():
-                return
-            seen = {q: (_alive_count(c, q), time.monotonic()) for q in range(n) if q != me}
-        while seen:
+        seen = _call(lambda: {q: (_alive_count(c, q), time.monotonic()) for q in range(n) if q != me})
+        while seen and not _STOP.is_set():
             time.sleep(_HEARTBEAT_EVERY)
-            with _CALLS:
-                if _STOP.is_set():
-                    return
-                check(seen)
+            _call(check, seen)
 
     threading.Thread(target=watch, name="mpnc-watchdog", daemon=True).start()
 
 
-def stop_client_calls(timeout: float = 10.0) -> bool:
+def stop_client_calls(timeout: float = 10.0) -> None:
     """Make the heartbeat and watchdog threads stop calling the coordination service, and
-    wait (up to ``timeout`` s) until the call in flight, if any, has returned. True if it has.
+    wait (up to ``timeout`` s) until the call in flight, if any, has returned.
 
     Called at exit, before JAX's shutdown. A daemon thread still inside a client call when
     the interpreter finalizes is ended by ``pthread_exit`` as it comes back to Python; that
@@ -396,8 +390,6 @@ def stop_client_calls(timeout: float = 10.0) -> bool:
     _STOP.set()
     if _CALLS.acquire(timeout=timeout):
         _CALLS.release()
-        return True
-    return False
 
 
 def _leave(c, me: int) -> None:

@@ -114,15 +114,12 @@ def test_launcher_names_a_hung_process(tmp_path):
 
 # --- real jax.distributed jobs --------------------------------------------------------------
 LEAVE = textwrap.dedent("""
-    import sys, time
-    from types import SimpleNamespace
+    import argparse, time
     from mpnc_jax import distributed
     distributed._HEARTBEAT_EVERY = 0.0   # the threads are nearly always inside a client call
-    arg = lambda name: sys.argv[sys.argv.index(name) + 1]
-    s = distributed.settings_from_args(SimpleNamespace(
-        coordinator=arg("--coordinator"), num_processes=int(arg("--num-processes")),
-        process_id=int(arg("--process-id")), local_processes=None, process_timeout=float(arg("--process-timeout"))))
-    distributed.initialize(s, label="job")
+    p = argparse.ArgumentParser()
+    distributed.add_options(p)
+    distributed.initialize(distributed.settings_from_args(p.parse_args()), label="job")
     distributed.barrier("work done")
     if distributed.process_index() == 1:
         time.sleep(12.0)   # process 0 waits in JAX's shutdown meanwhile, longer than --process-timeout

@@ -175,10 +175,11 @@ hp.hover_plant(while_trimming=lambda: spin(1.0).block_until_ready())
 """
 
 
-def test_a_failing_trim_exits_with_its_own_status_while_work_ahead_runs(tmp_path):
+def test_a_failing_trim_exits_with_its_own_status_while_work_ahead_runs():
     """The ahead thread is inside a JAX call when the trim fails: the process still exits 3.
 
-    As a daemon thread it aborted the interpreter's finalization (SIGABRT, exit -6 / 134).
+    As a daemon thread it crashed the interpreter's finalization (-6, SIGABRT, on 3.11;
+    -11, SIGSEGV, on 3.13).
     """
     import subprocess
     import sys
