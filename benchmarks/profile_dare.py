@@ -12,7 +12,7 @@ proof alone (the certificate's stability test since session 11), the spectral-ra
 estimate alone (reported as ``spectral_radius``; the earlier
 one-normalization-per-squaring loop too), a Stein solve, one
 Gauss-Jordan solve, and the design-model evaluation ``plant.sdc``. With ``--single``
-also: the looped Gauss-Jordan solves (``lu_unbatched=False``, the unbatched solve
+also: the looped Gauss-Jordan solves (``unbatched="looped"``, the unbatched solve
 before issue 14's item 5), and warm starts: one and two Newton-Kleinman steps from the
 previous sample's P (gain, then a Stein solve), with their error against the certified
 solve. Printed: microseconds per system, medians of 3 runs after a compiling one (the
@@ -70,7 +70,7 @@ def main(batch: int = 64, single: bool = False) -> dict:
     n = Gam.shape[-2]
     no_newton = RiccatiOptions(newton_steps=0)
     uncertified = RiccatiOptions(newton_steps=0, check_stability=False)
-    looped_gj = RiccatiOptions(lu_unbatched=False)
+    looped_gj = RiccatiOptions(unbatched="looped")
 
     def over_samples(fn):
         inner = fn if single else jax.vmap(fn)
@@ -89,7 +89,7 @@ def main(batch: int = 64, single: bool = False) -> dict:
         ("uncertified (no Newton, no rho)", cert(uncertified), (Phi, Gam)),
     ]
     if single:
-        parts.append(("certified, looped Gauss-Jordan (lu_unbatched=False)", cert(looped_gj), (Phi, Gam)))
+        parts.append(("certified, looped Gauss-Jordan (unbatched=looped)", cert(looped_gj), (Phi, Gam)))
     Acl = jax.jit(over_samples(closed_loop))(Phi, Gam)
     Pc = jax.jit(over_samples(cert(RiccatiOptions())))(Phi, Gam)
     margin = float(np.sqrt(np.finfo(np.float64).eps))

@@ -16,9 +16,11 @@ on the 2-core CPU: single DARE <= 0.15 ms and >= 8x scipy; batched <= 25 us per 
 and >= 48x scipy (the ``goal14``/``met14`` columns). A certified DARE of this size is
 about 0.5 MFLOP, ~10 us at one AVX2 core's peak (``vs_arith``: per-solve time / 10 us).
 
-Context row: the single solve with ``RiccatiOptions(lu_unbatched=False)`` (the looped
-pure-jnp elimination instead of LAPACK LU in the unbatched program), timed in the same
-process, so that the LU lever's before/after needs no second run.
+Context rows: the single solve with ``RiccatiOptions(unbatched="looped")`` (the looped
+pure-jnp elimination instead of LAPACK LU in the unbatched program), with
+``unbatched="lu"`` (LU and library products: the default before session 16's fused
+products) and with ``unbatched="unrolled"``, timed interleaved in the same process, so
+that each lever's before/after needs no second run.
 
 Dispatch row: the same single solve in a child process started with
 ``jax_cpu_enable_async_dispatch=False`` (JAX reads it when the CPU client starts, so it
@@ -48,7 +50,11 @@ from mpnc_jax.linalg import RiccatiOptions
 #: doubling only, no Newton step, no stability certificate. Not a shipped configuration.
 UNCERTIFIED = RiccatiOptions(newton_steps=0, check_stability=False)
 #: The unbatched solve as it was before issue 14's item 5: looped Gauss-Jordan, no LAPACK LU.
-GJ_SINGLE = RiccatiOptions(lu_unbatched=False)
+GJ_SINGLE = RiccatiOptions(unbatched="looped")
+#: The unbatched solve of sessions 9-15: LAPACK LU and library products (before the fused products).
+LU_SINGLE = RiccatiOptions(unbatched="lu")
+#: Fused products and the doubling's elimination unrolled (the faster single solve on jax 0.12).
+UNROLLED_SINGLE = RiccatiOptions(unbatched="unrolled")
 #: Issue 14's arithmetic estimate of one certified DARE, n = 12, m = 4 (0.5 MFLOP at AVX2 peak).
 ARITH_S = 10e-6
 
@@ -154,6 +160,8 @@ def run(quick: bool = False) -> dict:
     vg = jax.value_and_grad(loss_d, argnums=(0, 1, 2, 3))
     single = jax.jit(solve_dare)
     single_gj = jax.jit(lambda A, B, Q, R: solve_dare(A, B, Q, R, options=GJ_SINGLE))
+    single_lu = jax.jit(lambda A, B, Q, R: solve_dare(A, B, Q, R, options=LU_SINGLE))
+    single_un = jax.jit(lambda A, B, Q, R: solve_dare(A, B, Q, R, options=UNROLLED_SINGLE))
     single_c = jax.jit(solve_care)
     batched = jax.jit(jax.vmap(solve_dare))
     batched_c = jax.jit(jax.vmap(solve_care))
@@ -162,9 +170,10 @@ def run(quick: bool = False) -> dict:
     vg_batched = jax.jit(jax.vmap(vg))
 
     args1 = (jA[0], jB[0], jQ[0], jR[0])
-    # the two single-solve variants are timed interleaved (sample by sample), so that the
-    # load of a shared machine drifting during the run hits both alike
-    t_single, t_single_gj = _interleaved([single, single_gj], args1, repeats=repeats, number=number)
+    # the single-solve variants are timed interleaved (sample by sample), so that the
+    # load of a shared machine drifting during the run hits all alike
+    t_single, t_single_gj, t_single_lu, t_single_un = _interleaved(
+        [single, single_gj, single_lu, single_un], args1, repeats=repeats, number=number)
     t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
     t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
     t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)
@@ -203,10 +212,18 @@ def run(quick: bool = False) -> dict:
              "goal14": "<= 0.15 ms and scipy/jax >= 8",
              "met14": t_sync["median_s"] <= 0.15e-3 and sd / t_sync["median_s"] >= 8,
              "vs_arith": va(t_sync["median_s"])}]),
-        {"task": "context: DARE single, looped Gauss-Jordan (lu_unbatched=False)", "n": n, "m": m, "batch": 1,
+        {"task": "context: DARE single, looped Gauss-Jordan (unbatched='looped')", "n": n, "m": m, "batch": 1,
          "per_solve_ms": t_single_gj["median_s"] * ms, "p95_ms": t_single_gj["p95_s"] * ms,
          "compile_s": t_single_gj["first_s"], "ratio": t_single_gj["median_s"] / sd,
          "goal": "before (issue 14)", "met": ""},
+        {"task": "context: DARE single, LU and library products (unbatched='lu')", "n": n, "m": m, "batch": 1,
+         "per_solve_ms": t_single_lu["median_s"] * ms, "p95_ms": t_single_lu["p95_s"] * ms,
+         "compile_s": t_single_lu["first_s"], "ratio": t_single_lu["median_s"] / sd,
+         "goal": "before (session 16)", "met": "", "vs_arith": va(t_single_lu["median_s"])},
+        {"task": "context: DARE single, fused, elimination unrolled (unbatched='unrolled')", "n": n, "m": m,
+         "batch": 1, "per_solve_ms": t_single_un["median_s"] * ms, "p95_ms": t_single_un["p95_s"] * ms,
+         "compile_s": t_single_un["first_s"], "ratio": t_single_un["median_s"] / sd,
+         "goal": "option", "met": "", "vs_arith": va(t_single_un["median_s"])},
         {"task": "DARE batch: jit(vmap(solve_dare))", "n": n, "m": m, "batch": batch,
          "per_solve_ms": per_b * ms, "p95_ms": t_batch["p95_s"] / batch * ms,
          "compile_s": t_batch["first_s"], "ratio": sd / per_b,

@@ -131,8 +131,8 @@ def test_expm_wide_batch_takes_the_chunked_path():
 
 
 def test_unbatched_expm_solves_by_lu_and_vmapped_never_holds_lapack():
-    """An unbatched expm solves its Pade system by LAPACK LU (``lu_unbatched``); vmapped ones,
-    and every derivative (the Frechet recurrence), use the pure-jnp elimination. Both agree
+    """An unbatched expm solves its Pade system by LAPACK LU (for any unbatched method of the
+    default ``RiccatiOptions``); vmapped ones, and every derivative (the Frechet recurrence), use the pure-jnp elimination. Both agree
     with scipy, and with each other to round-off, on the helicopter's 16 x 16 size."""
     rng = np.random.default_rng(11)
     Ms = rng.normal(size=(6, 16, 16)) * np.array([1e-3, 0.05, 0.3, 1.0, 4.0, 20.0])[:, None, None]

@@ -354,13 +354,15 @@ def test_batch_matches_single_solves_within_documented_tolerance():
         assert worst <= 1e-11, worst
 
 
-def test_unbatched_lu_solves_match_the_elimination_and_stay_out_of_vmapped_programs():
-    """Single solves use LAPACK LU (``RiccatiOptions.lu_unbatched``, the default); vmapped
-    ones never do. The two agree with the pure-jnp elimination to round-off on the DARE and
-    CARE classes (and in certificate and iteration count), n = 12 included."""
+def test_unbatched_methods_match_the_elimination_and_stay_out_of_vmapped_programs():
+    """Single solves use LAPACK LU with fused products (``RiccatiOptions.unbatched``,
+    default ``"fused"``; also ``"unrolled"`` and ``"lu"``); vmapped ones never use LU. All
+    agree with the looped pure-jnp elimination to round-off on the DARE and CARE classes
+    (and in certificate and iteration count), n = 12 included."""
     from mpnc_jax.linalg import RiccatiOptions
 
-    gj = RiccatiOptions(lu_unbatched=False)
+    gj = RiccatiOptions(unbatched="looped")
+    others = {k: RiccatiOptions(unbatched=k) for k in ("fused", "unrolled", "lu")}
     for solve, gen, kind, seed, n, m in ((solve_dare_certified, dare_system, "c2d", 41, 12, 4),
                                          (solve_dare_certified, dare_system, "random", 42, 4, 2),
                                          (solve_care_certified, care_system, "random", 43, 6, 2)):
@@ -377,11 +379,60 @@ def test_unbatched_lu_solves_match_the_elimination_and_stay_out_of_vmapped_progr
         assert batch_dims and all(d == "0" for d in batch_dims), batch_dims
         text = jax.jit(jax.vmap(jax.jacfwd(P_of))).lower(A[:2], B[:2], Q[:2], R[:2]).as_text()
         assert "lapack" not in text.lower()
+        fns = {k: jax.jit(lambda *a, solve=solve, o=o: solve(*a, options=o)) for k, o in others.items()}
         for i in range(6):
-            a, b = lu_fn(A[i], B[i], Q[i], R[i]), gj_fn(A[i], B[i], Q[i], R[i])
-            assert bool(a.ok) and bool(b.ok) and int(a.iterations) == int(b.iterations)
-            assert _relerr(np.asarray(a.P), np.asarray(b.P)) < 1e-11
-            assert _relerr(np.asarray(a.K), np.asarray(b.K)) < 1e-11
+            b = gj_fn(A[i], B[i], Q[i], R[i])
+            for a in (f(A[i], B[i], Q[i], R[i]) for f in fns.values()):
+                assert bool(a.ok) and bool(b.ok) and int(a.iterations) == int(b.iterations)
+                assert _relerr(np.asarray(a.P), np.asarray(b.P)) < 1e-11
+                assert _relerr(np.asarray(a.K), np.asarray(b.K)) < 1e-11
+
+
+def _dots(text):
+    return text.count("stablehlo.dot_general")
+
+
+def test_fused_products_only_in_small_unbatched_programs():
+    """``unbatched="fused"`` writes the unbatched solve's products as multiply-reduce
+    (at least 20 fewer ``dot_general`` than ``"lu"``: 45 here) for n <= FUSED_MAX only; a vmapped program and a
+    larger n keep the library products (the same dot count as ``"lu"``)."""
+    from mpnc_jax.linalg import RiccatiOptions
+    from mpnc_jax.linalg.options import FUSED_MAX
+
+    fused, lu = RiccatiOptions(unbatched="fused"), RiccatiOptions(unbatched="lu")
+    for n, m in ((FUSED_MAX, 4), (FUSED_MAX + 1, 4)):
+        A, B, Q, R = batch(dare_system, "c2d", 44, n, m, count=2)
+
+        def lowered(o, vmapped):
+            f = lambda *a: solve_dare_certified(*a, options=o).K  # noqa: E731
+            args = (A, B, Q, R) if vmapped else (A[0], B[0], Q[0], R[0])
+            return jax.jit(jax.vmap(f) if vmapped else f).lower(*args).as_text()
+
+        single_f, single_l = _dots(lowered(fused, False)), _dots(lowered(lu, False))
+        if n <= FUSED_MAX:
+            # the doubling body, residual, gains, refinement and Lyapunov proof: > 20 product sites
+            # (the unrolled spectral-radius squarings, dead code here, stay dots in both)
+            assert single_f <= single_l - 20, (single_f, single_l)
+        else:
+            assert single_f == single_l, (single_f, single_l)
+        assert _dots(lowered(fused, True)) == _dots(lowered(lu, True))
+
+
+def test_small_matmul_fused_equals_the_product():
+    from mpnc_jax.linalg.solve import FUSED, UNROLLED, small_matmul
+
+    rng = np.random.default_rng(5)
+    X, Y = rng.normal(size=(7, 5)), rng.normal(size=(5, 3))
+    for method in (FUSED, UNROLLED, False, "lu"):
+        np.testing.assert_allclose(np.asarray(small_matmul(jnp.asarray(X), jnp.asarray(Y), method)), X @ Y,
+                                   rtol=1e-14, atol=1e-14)
+
+
+def test_unknown_unbatched_method_is_refused():
+    from mpnc_jax.linalg import RiccatiOptions
+
+    with pytest.raises(ValueError, match="unbatched must be one of"):
+        RiccatiOptions(unbatched="fast")
 
 
 # ----------------------------------------------------------------------------- degenerate cases

@@ -19,8 +19,8 @@ from their :class:`~mpnc_jax.linalg.RiccatiOptions`.
 
 Results against single (unbatched) solves: the same algorithm, but not
 bit-identical. The batched program is fused differently by XLA, and by default
-runs unrolled eliminations (the single solve: LAPACK LU, or looped eliminations with
-``RiccatiOptions(lu_unbatched=False)``), so the floating-point
+runs unrolled eliminations (the single solve: LAPACK LU with fused products, or the
+other ``RiccatiOptions.unbatched`` methods), so the floating-point
 operations are associated differently: items of a batch agree with the single
 solve to round-off amplified by the problem's conditioning. For the certified
 Riccati solvers this is tested (``tests/test_riccati.py``,

@@ -5,8 +5,8 @@
 beside another batched LU (see :mod:`mpnc_jax.linalg.solve`). :func:`expm` here
 is the same algorithm family (Higham 2005 scaling and squaring with the
 degree-13 Pade approximant). Its Pade system is solved the way the Riccati solvers
-solve theirs: an unbatched call uses LAPACK LU (``RiccatiOptions.lu_unbatched`` of
-the default options; on jax 0.10.2 a looped elimination of the 16 x 16 system took
+solve theirs: an unbatched call uses LAPACK LU (whatever ``RiccatiOptions.unbatched`` of
+the default options says; on jax 0.10.2 a looped elimination of the 16 x 16 system took
 about 2.8 times as long), and the batching rule of its ``custom_vmap``
 (:func:`~mpnc_jax.linalg.batching.cpu_chunked`) runs ``gj_solve`` instead, so a
 vmapped program never holds a batched ``getrf``. The
@@ -27,7 +27,7 @@ from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS
-from mpnc_jax.linalg.solve import small_solve
+from mpnc_jax.linalg.solve import LU, UNBATCHED, small_solve
 from mpnc_jax.pytree import is_concrete
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
@@ -81,7 +81,10 @@ def _expm_chunked(max_squarings: int):
     opts = DEFAULT_OPTIONS
 
     def single(A):
-        return _expm_primal(A, max_squarings, unroll=opts.solver_for(A.shape[-1], batched=False))
+        # LAPACK LU for any unbatched method: fused 16 x 16 products ran 2x slower than ``dot``
+        # here (benchmarks/RESULTS.md, session 16)
+        method = opts.solver_for(A.shape[-1], batched=False)
+        return _expm_primal(A, max_squarings, unroll=LU if method in UNBATCHED else method)
 
     def batched(A):
         unroll = opts.unroll_for(A.shape[-1], batched=True)

@@ -113,7 +113,8 @@ def _lyap_item(A, Q, gamma, maxiter, unroll):
 
 def _lyap_primal(opts: RiccatiOptions):
     """(A, Q, gamma) -> X with ``A X + X A' + Q = 0`` (NaN where not converged), chunked."""
-    single = functools.partial(_lyap_item, maxiter=opts.smith_maxiter, unroll=opts.solver_for(0, False))
+    def single(A, Q, g):
+        return _lyap_item(A, Q, g, opts.smith_maxiter, opts.solver_for(A.shape[-1], batched=False))
 
     def batched(A, Q, g):
         unroll = opts.unroll_for(A.shape[-1], batched=True)

@@ -18,11 +18,21 @@ from __future__ import annotations
 
 from mpnc_jax import pytree
 
-__all__ = ["RiccatiOptions", "DEFAULT_OPTIONS", "UNROLL_MAX"]
+__all__ = ["RiccatiOptions", "DEFAULT_OPTIONS", "UNROLL_MAX", "FUSED_MAX"]
 
 #: Largest dimension for which a Gauss-Jordan elimination is unrolled in Python
 #: when ``RiccatiOptions.unroll`` is None (inside chunked vmapped batches).
 UNROLL_MAX = 32
+
+#: Largest dimension for which ``RiccatiOptions.unbatched = "fused"`` or ``"unrolled"``
+#: applies (larger: LAPACK LU and library products). Single DAREs in a scan (c2d class,
+#: ``m = n // 3``, session 16): fused 1.2-2.3x faster than LU for n = 4..15 on both jax
+#: versions, but 1.5-5x slower for n = 16, 24 and 32 (and a fused 16 x 16 ``expm`` 2x slower):
+#: the cap keeps to the sizes measured to gain, with a margin.
+FUSED_MAX = 12
+
+#: Values of :attr:`RiccatiOptions.unbatched`.
+UNBATCHED_METHODS = ("fused", "unrolled", "lu", "looped")
 
 
 def _static(default):
@@ -57,12 +67,20 @@ class RiccatiOptions(pytree.PyTreeNode):
         chunks on the CPU backend (``batching.py``); None: never chunk.
       unroll: Gauss-Jordan eliminations unrolled in Python (True), looped (False), or
         None: unrolled inside chunked vmapped batches for n <= UNROLL_MAX, looped otherwise.
-      lu_unbatched: with ``unroll=None``, the solves of an *unbatched* (single) solve are
-        LAPACK LU (``jnp.linalg.solve``) instead of the looped elimination: 3 library calls
-        in place of ``n`` loop iterations of small kernels. Batched (vmapped) solves never
-        use it: the chunked vmap rule swaps in the Gauss-Jordan per-item function, so no
-        vmapped program holds a batched ``getrf`` (the 2-thread CPU deadlock, ``solve.py``).
-        Results agree with the elimination's to round-off (not bit-identical).
+      unbatched: with ``unroll=None``, how an *unbatched* (single) solve runs its
+        eliminations and small products. ``"fused"`` (default): for ``n <= FUSED_MAX``
+        (12), products written as broadcast multiply-reduce (``solve.small_matmul``),
+        which XLA fuses into a few loop kernels instead of one library call (~0.7 us) per
+        12 x 12 product, and solves by LAPACK LU; about as much to compile as ``"lu"``.
+        ``"unrolled"``: the same, and the doubling's per-iteration solve an unrolled
+        elimination, which XLA fuses too: faster again on jax 0.12 (not on 0.10), at
+        ~1-1.5 s more compile time per DARE in a program. Larger ``n``: both as ``"lu"``.
+        ``"lu"``: LAPACK LU (``jnp.linalg.solve``, 3 calls per solve) and library
+        products. ``"looped"``: the looped elimination (``lax.fori_loop``), the smallest
+        program. Batched (vmapped) solves never use LU or the fused products: the chunked
+        vmap rule swaps in the Gauss-Jordan per-item function, so no vmapped program holds
+        a batched ``getrf`` (the 2-thread CPU deadlock, ``solve.py``). The three agree to
+        round-off (not bit-identical); speeds in ``benchmarks/RESULTS.md``, session 16.
     """
 
     maxiter: int = _static(60)
@@ -77,7 +95,7 @@ class RiccatiOptions(pytree.PyTreeNode):
     smith_maxiter: int = _static(50)
     cpu_chunk: int | None = _static(64)
     unroll: bool | None = _static(None)
-    lu_unbatched: bool = _static(True)
+    unbatched: str = _static("fused")
 
     def __post_init__(self):
         for name in ("maxiter", "newton_steps", "fallback_newton", "rho_squarings", "smith_maxiter"):
@@ -86,6 +104,8 @@ class RiccatiOptions(pytree.PyTreeNode):
                 raise ValueError(f"RiccatiOptions.{name} must be a non-negative int, got {v!r}")
         if self.cpu_chunk is not None and (not isinstance(self.cpu_chunk, int) or self.cpu_chunk < 1):
             raise ValueError(f"RiccatiOptions.cpu_chunk must be a positive int or None, got {self.cpu_chunk!r}")
+        if self.unbatched not in UNBATCHED_METHODS:
+            raise ValueError(f"RiccatiOptions.unbatched must be one of {UNBATCHED_METHODS}, got {self.unbatched!r}")
         for name in ("tol", "residual_tol", "stability_margin", "refine_tol"):
             v = getattr(self, name)
             if v is not None and not (float(v) >= 0.0):
@@ -98,10 +118,14 @@ class RiccatiOptions(pytree.PyTreeNode):
         return bool(batched and n <= UNROLL_MAX)
 
     def solver_for(self, n: int, batched: bool):
-        """Solve method (``solve.small_solve``) of an (n, n) system: ``"lu"`` (LAPACK LU,
-        unbatched only, see ``lu_unbatched``) or the ``unroll`` bool of :meth:`unroll_for`."""
-        if not batched and self.unroll is None and self.lu_unbatched:
-            return "lu"
+        """Solve and product method (``solve.small_solve``, ``solve.small_matmul``) of an
+        (n, n) system: ``"fused"`` or ``"lu"`` (unbatched only, see ``unbatched``) or the
+        ``unroll`` bool of :meth:`unroll_for`."""
+        if not batched and self.unroll is None:
+            if self.unbatched in ("fused", "unrolled"):
+                return self.unbatched if n <= FUSED_MAX else "lu"
+            if self.unbatched == "lu":
+                return "lu"
         return self.unroll_for(n, batched)
 
 

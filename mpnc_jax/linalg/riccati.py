@@ -38,11 +38,14 @@ Algorithms (numerics in ``shared/reference/riccati.md``):
   The CARE needs a nonsingular (positive definite) ``R`` (as scipy's CARE).
 * Linear solves inside vmapped (batched) programs are ``gj_solve`` (pure ``jnp``),
   never LAPACK LU: vmapped programs with two batched ``getrf`` calls deadlock on a
-  2-thread CPU. An unbatched solve uses LAPACK LU (``jnp.linalg.solve``) instead
-  (``RiccatiOptions.lu_unbatched``, default True): its per-item function is the
-  unbatched side of a ``custom_vmap`` (``batching.cpu_chunked``) whose batching rule
-  runs the Gauss-Jordan variant, so LU never gets batched. Derivative rules
-  (tangent solves, final gain) keep ``gj_solve`` in both cases.
+  2-thread CPU. An unbatched solve uses LAPACK LU (``jnp.linalg.solve``) instead, and
+  for ``n <= 12`` writes its small products as fused multiply-reduce rather than one
+  library call each (``RiccatiOptions.unbatched``, default ``"fused"``; ``"unrolled"``
+  also unrolls the doubling's elimination; ``"lu"``, ``"looped"``): its per-item
+  function is the unbatched side of a ``custom_vmap`` (``batching.cpu_chunked``) whose
+  batching rule runs the Gauss-Jordan variant with library products, so neither LU nor
+  the fused products ever get batched. Derivative rules (tangent solves, final gain)
+  keep ``gj_solve`` and library products in every case.
 * Derivatives by implicit differentiation as a ``jax.custom_jvp``: the tangent
   ``dX`` of the reduced equation solves one Stein (DARE) or Lyapunov (CARE)
   equation in the closed loop ``Ac = A - BK``,
@@ -125,7 +128,7 @@ from mpnc_jax.linalg.lyapunov import (
     stein_linear,
 )
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
-from mpnc_jax.linalg.solve import LU, gj_solve, small_solve
+from mpnc_jax.linalg.solve import LU, UNBATCHED, gj_solve, small_matmul, small_solve
 from mpnc_jax.pytree import is_concrete
 
 __all__ = [
@@ -262,7 +265,7 @@ def _exceeds(M: jax.Array, tau, method) -> jax.Array:
     unrolled (True) or looped (False); no LAPACK call in batched programs."""
     n = M.shape[-1]
     M = M - tau * jnp.eye(n, dtype=M.dtype)
-    if method == LU:
+    if method in UNBATCHED:
         return jnp.all(jnp.isfinite(jnp.linalg.cholesky(M)))
 
     def step(k, c):
@@ -294,11 +297,11 @@ def _lyapunov_proves(Ac: jax.Array, X: jax.Array, margin: float, method) -> jax.
     delta = 1.0 - (1.0 - margin) ** 2
     Xs = _sym(X)
     nx, na = jnp.linalg.norm(Xs), jnp.linalg.norm(Ac)
-    M = _sym(Xs - Ac.T @ Xs @ Ac) - delta * Xs
+    M = _sym(Xs - small_matmul(Ac.T, small_matmul(Xs, Ac, method), method)) - delta * Xs
     # round-off of the computed matrices and of the factorization (Frobenius bounds)
     tau_x = 4.0 * n * eps * nx
     tau_m = 4.0 * n * eps * (1.0 + na * na) * nx
-    if method == LU:   # one LAPACK call: the block diagonal of both
+    if method in UNBATCHED:   # one LAPACK call: the block diagonal of both
         Z = jnp.zeros_like(Xs)
         D = jnp.block([[Xs - tau_x * jnp.eye(n, dtype=X.dtype), Z], [Z, M - tau_m * jnp.eye(n, dtype=X.dtype)]])
         return _exceeds(D, 0.0, LU) & jnp.isfinite(nx) & jnp.isfinite(na)
@@ -383,15 +386,18 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
         k, _, _, _, inc, nrm = c
         return (k < maxiter) & (inc > tol * nrm) & jnp.isfinite(inc)
 
+    def mm(X, Y):
+        return small_matmul(X, Y, unroll)
+
     def body(c):
         k, Ak, Gk, Hk, _, _ = c
-        W = eye + Gk @ Hk
+        W = eye + mm(Gk, Hk)
         Sol = small_solve(W, jnp.concatenate([Ak, Gk], axis=1), unroll)
         WA, WG = Sol[:, :n], Sol[:, n:]
-        D = _sym(Ak.T @ Hk @ WA)
+        D = _sym(mm(Ak.T, mm(Hk, WA)))
         Hn = Hk + D
-        Gn = _sym(Gk + Ak @ WG @ Ak.T)
-        An = Ak @ WA
+        Gn = _sym(Gk + mm(mm(Ak, WG), Ak.T))
+        An = mm(Ak, WA)
         return k + 1, An, Gn, Hn, jnp.linalg.norm(D), jnp.linalg.norm(Hn)
 
     big = jnp.asarray(jnp.finfo(A0.dtype).max, A0.dtype)
@@ -402,30 +408,38 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
 
 
 def _once(unroll):
-    """Solve method of a one-off (not per-iteration) solve: LU where the caller's is LU
-    (unbatched), else the compact looped elimination (in batches too: small program)."""
-    return LU if unroll == LU else False
+    """Solve method of a one-off (not per-iteration) solve: LU where the caller's is an
+    unbatched method (one library call, little to compile), else the compact looped
+    elimination (in batches too: small program)."""
+    return LU if unroll in UNBATCHED else False
+
+
+def _per_solve(unroll):
+    """Method of an (m, m) solve done a few times per Riccati solve (gains, the cross-term
+    reduction): LU in unbatched programs (only the doubling's per-iteration solve is
+    worth an unrolled elimination there), else the caller's (unrolled in batches)."""
+    return LU if unroll in UNBATCHED else unroll
 
 
 def _gain(A, B, R, S, X, discrete, unroll=False):
     """DARE ``K = (R + B'XB)^-1 (B'XA + S')``; CARE ``K = R^-1 (B'X + S')``; (m, n)."""
     if discrete:
-        XB = X @ B
-        rhs = XB.T @ A
-        M = _sym(R + B.T @ XB)
+        XB = small_matmul(X, B, unroll)
+        rhs = small_matmul(XB.T, A, unroll)
+        M = _sym(R + small_matmul(B.T, XB, unroll))
     else:
-        rhs = B.T @ X
+        rhs = small_matmul(B.T, X, unroll)
         M = R
     if S is not None:
         rhs = rhs + S.T
-    return small_solve(M, rhs, unroll)
+    return small_solve(M, rhs, _per_solve(unroll))
 
 
-def _weight(Q, R, S, K):
-    """Stage weight of the gain K: ``Q + K'RK - SK - K'S'``."""
-    W = Q + K.T @ R @ K
+def _weight(Q, R, S, K, method=False):
+    """Stage weight of the gain K: ``Q + K'RK - SK - K'S'`` (``method``: of ``small_matmul``)."""
+    W = Q + small_matmul(K.T, small_matmul(R, K, method), method)
     if S is not None:
-        SK = S @ K
+        SK = small_matmul(S, K, method)
         W = W - SK - SK.T
     return _sym(W)
 
@@ -434,10 +448,11 @@ def _reduce_cross(A, B, Q, R, S, unroll):
     """``(A - B R^-1 S', B R^-1 B', Q - S R^-1 S')``."""
     n = A.shape[0]
     if S is None:
-        return A, _sym(B @ small_solve(R, B.T, unroll)), _sym(Q)
-    Z = small_solve(R, jnp.concatenate([B.T, S.T], axis=1), unroll)
+        return A, _sym(small_matmul(B, small_solve(R, B.T, _per_solve(unroll)), unroll)), _sym(Q)
+    Z = small_solve(R, jnp.concatenate([B.T, S.T], axis=1), _per_solve(unroll))
     RiB, RiS = Z[:, :n], Z[:, n:]
-    return A - B @ RiS, _sym(B @ RiB), _sym(Q - S @ RiS)
+    return (A - small_matmul(B, RiS, unroll), _sym(small_matmul(B, RiB, unroll)),
+            _sym(Q - small_matmul(S, RiS, unroll)))
 
 
 def _care_gamma(A, G, Q):
@@ -524,20 +539,24 @@ def _residual(args, X, discrete, unroll):
     A, B, Q, R = args[:4]
     S = args[4] if len(args) > 4 else None
     K = _gain(A, B, R, S, X, discrete, unroll)
-    XA = X @ A
+
+    def mm(X, Y):
+        return small_matmul(X, Y, unroll)
+
+    XA = mm(X, A)
     if discrete:
-        T1 = A.T @ XA
-        L = XA.T @ B                       # A'XB (+ S)
+        T1 = mm(A.T, XA)
+        L = mm(XA.T, B)                    # A'XB (+ S)
         if S is not None:
             L = L + S
-        T2 = L @ K                         # (A'XB + S)(R + B'XB)^-1 (B'XA + S')
+        T2 = mm(L, K)                      # (A'XB + S)(R + B'XB)^-1 (B'XA + S')
         res = T1 - X - T2 + Q
         scale = jnp.linalg.norm(T1) + jnp.linalg.norm(X) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
     else:
-        L = X @ B
+        L = mm(X, B)
         if S is not None:
             L = L + S
-        T2 = L @ K                         # (XB + S) R^-1 (B'X + S')
+        T2 = mm(L, K)                      # (XB + S) R^-1 (B'X + S')
         res = XA.T + XA - T2 + Q
         scale = 2.0 * jnp.linalg.norm(XA) + jnp.linalg.norm(T2) + jnp.linalg.norm(Q)
     return jnp.linalg.norm(res) / jnp.maximum(scale, jnp.finfo(X.dtype).tiny), K
@@ -552,9 +571,9 @@ def _refined(args, X, opts, discrete, unroll):
         # Ac'XAc + W(K) - X (DARE) / Ac'X + XAc + W(K) (CARE); the update solves
         # dX = Ac' dX Ac + res / Ac' dX + dX Ac + res = 0.
         K = _gain(A, B, R, S, X, discrete, unroll)
-        Ac = A - B @ K
+        Ac = A - small_matmul(B, K, unroll)
         if discrete:
-            res = _sym(Ac.T @ X @ Ac + _weight(Q, R, S, K) - X)
+            res = _sym(small_matmul(Ac.T, small_matmul(X, Ac, unroll), unroll) + _weight(Q, R, S, K, unroll) - X)
             dX = _smith_nan(Ac.T, res, opts.smith_maxiter)
         else:
             XAc = X @ Ac
@@ -571,7 +590,7 @@ def _certified_matrix(args, K, discrete, unroll):
     """The matrix whose spectral radius the certificate bounds: DARE ``Ac = A - BK``; CARE
     the balanced Cayley image ``(Ac - gI)^-1 (Ac + gI)`` (``rho < 1`` iff ``Re eig(Ac) < 0``)."""
     A, B = args[:2]
-    Ac = A - B @ K
+    Ac = A - small_matmul(B, K, unroll)
     return Ac if discrete else _cayley(Ac, unroll)
 
 

@@ -9,8 +9,10 @@ jit, differentiate (ordinary autodiff through the elimination; the pivot
 choice is piecewise constant) and run on any backend.
 
 :func:`small_solve` picks between these and LAPACK LU by a static method: the Riccati
-solvers use LU only in unbatched programs (``RiccatiOptions.lu_unbatched``), where it
-replaces ``n`` loop iterations of small kernels by three library calls.
+solvers use LU only in unbatched programs (``RiccatiOptions.unbatched``), where it
+replaces ``n`` loop iterations of small kernels by three library calls. There,
+:func:`small_matmul` (method ``FUSED`` or ``UNROLLED``) also writes small products as
+broadcast multiply-reduce, which XLA fuses instead of making one library call each.
 
 They are meant for the small systems of control work (n up to a few dozen).
 Cost is O(n^2 (n + k)). The elimination is either a ``lax.fori_loop`` over one
@@ -33,11 +35,20 @@ __all__ = ["gj_solve", "gj_inv", "UNROLL_MAX"]
 
 #: ``method`` value of :func:`small_solve` for a LAPACK LU solve (unbatched programs only).
 LU = "lu"
+#: ``method`` values for unbatched programs of small matrices. Both write every product of
+#: :func:`small_matmul` as a broadcast multiply-reduce, so that XLA fuses chains of them
+#: into a few loop kernels instead of one library call per product. ``FUSED`` solves by
+#: LAPACK LU (as ``LU``); ``UNROLLED`` by the unrolled elimination, which XLA fuses too
+#: (faster to run, more to compile).
+FUSED = "fused"
+UNROLLED = "unrolled"
+#: The methods for unbatched programs only (never under ``vmap``).
+UNBATCHED = (LU, FUSED, UNROLLED)
 
 from mpnc_jax.linalg.options import UNROLL_MAX  # noqa: E402  (re-exported)
 
 
-def _gj_step(j, M: jax.Array) -> jax.Array:
+def _gj_step(j, M: jax.Array, fused: bool = False) -> jax.Array:
     """One Gauss-Jordan step on the augmented matrix ``M = [A | B]`` (n, n + k).
 
     ``j`` is a Python int (unrolled) or a traced int (fori_loop): both use the
@@ -52,7 +63,8 @@ def _gj_step(j, M: jax.Array) -> jax.Array:
     p = jnp.argmax(cand)
     e_p = (rows == p).astype(M.dtype)
     e_j = (rows == j).astype(M.dtype)
-    row_p = e_p @ M                                   # (n + k,)
+    # (n + k,); fused: a multiply-reduce, which XLA fuses with the step (unbatched programs)
+    row_p = jnp.sum(e_p[:, None] * M, axis=0) if fused else e_p @ M
     M = M + jnp.outer(e_j - e_p, row_p - M[j])        # swap rows j and p
     pivot_row = row_p / row_p[j]
     # Eliminate column j from every other row, then put the scaled pivot row back.
@@ -78,8 +90,8 @@ def gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool = False) -> jax.Array:
     return _gj_solve(jnp.asarray(A), B, unroll=bool(unroll))
 
 
-@functools.partial(jax.jit, static_argnames=("unroll",))
-def _gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool) -> jax.Array:
+@functools.partial(jax.jit, static_argnames=("unroll", "fused"))
+def _gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool, fused: bool = False) -> jax.Array:
     A = jnp.asarray(A)
     B = jnp.asarray(B)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
@@ -93,7 +105,7 @@ def _gj_solve(A: jax.Array, B: jax.Array, *, unroll: bool) -> jax.Array:
     M = jnp.concatenate([A.astype(dtype), B2.astype(dtype)], axis=1)
     if unroll:
         for j in range(n):
-            M = _gj_step(j, M)
+            M = _gj_step(j, M, fused)
     else:
         M = lax.fori_loop(0, n, _gj_step, M)
     X = M[:, n:]
@@ -110,9 +122,12 @@ def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
     """Solve ``A X = B`` ((n, n), (n, k) or (n,)) by the static ``method``.
 
     ``method`` is ``LU`` (``"lu"``: ``jnp.linalg.solve``, a LAPACK ``getrf`` + ``getrs``
-    on CPU) or a bool, the ``unroll`` argument of :func:`gj_solve` (pure ``jnp``).
+    on CPU), ``FUSED`` (the same LU solve; the method name tells :func:`small_matmul` to
+    fuse), ``UNROLLED`` (the unrolled elimination with its row pick written as a
+    multiply-reduce, fused by XLA) or a bool, the ``unroll`` argument of :func:`gj_solve`
+    (pure ``jnp``).
 
-    ``LU`` is for *unbatched* programs only: it is what the per-item (single-solve)
+    ``LU``, ``FUSED`` and ``UNROLLED`` are for *unbatched* programs only: it is what the per-item (single-solve)
     function of a :func:`~mpnc_jax.linalg.batching.cpu_chunked` rule uses, which never
     runs under ``vmap`` (the rule replaces it by the batched function, whose solves are
     Gauss-Jordan): vmapped programs must not hold batched ``getrf`` calls (the 2-thread
@@ -121,7 +136,25 @@ def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
     kernels each (``benchmarks/RESULTS.md``, "Riccati speed (issue 14, item 5)").
     """
     if isinstance(method, str):
-        if method != LU:
+        if method == UNROLLED:
+            return _gj_solve(jnp.asarray(A), B, unroll=True, fused=True)
+        if method not in (LU, FUSED):
             raise ValueError(f"small_solve: unknown method {method!r}")
         return jnp.linalg.solve(A, B)
     return gj_solve(A, B, unroll=bool(method))
+
+
+def small_matmul(X: jax.Array, Y: jax.Array, method) -> jax.Array:
+    """``X @ Y`` of 2-D ``X`` (n, k) and ``Y`` (k, p) by the static ``method`` of :func:`small_solve`.
+
+    ``FUSED`` (unbatched programs of small matrices only): ``sum_k X[:, k, None] * Y[None, k, :]``,
+    a broadcast multiply-reduce that XLA fuses with its neighbours. For 12 x 12 matrices
+    in a single solve a chain of six such products ran 3-3.5x faster than six ``dot``
+    calls, each of which is one library call of ~0.6-0.8 us on the 2-core CPU
+    (``benchmarks/RESULTS.md``, session 16). It is O(n k p) memory inside the fusion and
+    slow when vmapped (a batched ``dot`` is faster there), so batched programs, and every
+    other method, use ``X @ Y``. Results differ from ``X @ Y`` at round-off (summation order).
+    """
+    if method in (FUSED, UNROLLED):
+        return jnp.sum(X[:, :, None] * Y[None, :, :], axis=1)
+    return X @ Y
