@@ -19,8 +19,8 @@ about 0.5 MFLOP, ~10 us at one AVX2 core's peak (``vs_arith``: per-solve time / 
 Context rows: the single solve with ``RiccatiOptions(unbatched="looped")`` (the looped
 pure-jnp elimination instead of LAPACK LU in the unbatched program), with
 ``unbatched="lu"`` (LU and library products: the default before session 16's fused
-products) and with ``unbatched="unrolled"``, timed interleaved in the same process, so
-that each lever's before/after needs no second run.
+products) and with ``unbatched="unrolled"`` (the last two not in quick mode), timed
+interleaved in the same process, so that each lever's before/after needs no second run.
 
 Dispatch row: the same single solve in a child process started with
 ``jax_cpu_enable_async_dispatch=False`` (JAX reads it when the CPU client starts, so it
@@ -172,8 +172,9 @@ def run(quick: bool = False) -> dict:
     args1 = (jA[0], jB[0], jQ[0], jR[0])
     # the single-solve variants are timed interleaved (sample by sample), so that the
     # load of a shared machine drifting during the run hits all alike
-    t_single, t_single_gj, t_single_lu, t_single_un = _interleaved(
-        [single, single_gj, single_lu, single_un], args1, repeats=repeats, number=number)
+    # (quick mode, CI's smoke test: the first two only; each variant is a compile)
+    variants = [single, single_gj] if quick else [single, single_gj, single_lu, single_un]
+    t_single, t_single_gj, *t_more = _interleaved(variants, args1, repeats=repeats, number=number)
     t_single_c = time_fn(single_c, jAc[0], jBc[0], jQ[0], jR[0], repeats=repeats, number=number)
     t_batch = time_fn(batched, jA, jB, jQ, jR, repeats=repeats)
     t_batch_c = time_fn(batched_c, jAc, jBc, jQ, jR, repeats=repeats)
@@ -216,14 +217,11 @@ def run(quick: bool = False) -> dict:
          "per_solve_ms": t_single_gj["median_s"] * ms, "p95_ms": t_single_gj["p95_s"] * ms,
          "compile_s": t_single_gj["first_s"], "ratio": t_single_gj["median_s"] / sd,
          "goal": "before (issue 14)", "met": ""},
-        {"task": "context: DARE single, LU and library products (unbatched='lu')", "n": n, "m": m, "batch": 1,
-         "per_solve_ms": t_single_lu["median_s"] * ms, "p95_ms": t_single_lu["p95_s"] * ms,
-         "compile_s": t_single_lu["first_s"], "ratio": t_single_lu["median_s"] / sd,
-         "goal": "before (session 16)", "met": "", "vs_arith": va(t_single_lu["median_s"])},
-        {"task": "context: DARE single, fused, elimination unrolled (unbatched='unrolled')", "n": n, "m": m,
-         "batch": 1, "per_solve_ms": t_single_un["median_s"] * ms, "p95_ms": t_single_un["p95_s"] * ms,
-         "compile_s": t_single_un["first_s"], "ratio": t_single_un["median_s"] / sd,
-         "goal": "option", "met": "", "vs_arith": va(t_single_un["median_s"])},
+        *[{"task": f"context: DARE single, {label} (unbatched={name!r})", "n": n, "m": m, "batch": 1,
+           "per_solve_ms": t["median_s"] * ms, "p95_ms": t["p95_s"] * ms, "compile_s": t["first_s"],
+           "ratio": t["median_s"] / sd, "goal": goal, "met": "", "vs_arith": va(t["median_s"])}
+          for t, (label, name, goal) in zip(t_more, (("LU and library products", "lu", "before (session 16)"),
+                                                     ("fused, elimination unrolled", "unrolled", "option")))],
         {"task": "DARE batch: jit(vmap(solve_dare))", "n": n, "m": m, "batch": batch,
          "per_solve_ms": per_b * ms, "p95_ms": t_batch["p95_s"] / batch * ms,
          "compile_s": t_batch["first_s"], "ratio": sd / per_b,

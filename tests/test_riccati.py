@@ -356,20 +356,22 @@ def test_batch_matches_single_solves_within_documented_tolerance():
 
 def test_unbatched_methods_match_the_elimination_and_stay_out_of_vmapped_programs():
     """Single solves use LAPACK LU with fused products (``RiccatiOptions.unbatched``,
-    default ``"fused"``; also ``"unrolled"`` and ``"lu"``); vmapped ones never use LU. All
-    agree with the looped pure-jnp elimination to round-off on the DARE and CARE classes
-    (and in certificate and iteration count), n = 12 included."""
+    default ``"fused"``); vmapped ones never use LU. The default agrees with the looped
+    pure-jnp elimination to round-off on the DARE and CARE classes (and in certificate and
+    iteration count), n = 12 included; ``"unrolled"`` and ``"lu"`` too, checked on the
+    n = 12 class only (the one size where all four differ; each method is a compile)."""
     from mpnc_jax.linalg import RiccatiOptions
 
     gj = RiccatiOptions(unbatched="looped")
-    others = {k: RiccatiOptions(unbatched=k) for k in ("fused", "unrolled", "lu")}
+    more = {k: RiccatiOptions(unbatched=k) for k in ("unrolled", "lu")}
     for solve, gen, kind, seed, n, m in ((solve_dare_certified, dare_system, "c2d", 41, 12, 4),
                                          (solve_dare_certified, dare_system, "random", 42, 4, 2),
                                          (solve_care_certified, care_system, "random", 43, 6, 2)):
+        others = more if n == 12 else {}
         A, B, Q, R = batch(gen, kind, seed, n, m, count=6)
-        lu_fn = jax.jit(solve)
+        default_fn = jax.jit(solve)
         gj_fn = jax.jit(lambda *a, solve=solve: solve(*a, options=gj))
-        assert "lapack" in lu_fn.lower(A[0], B[0], Q[0], R[0]).as_text().lower()
+        assert "lapack" in default_fn.lower(A[0], B[0], Q[0], R[0]).as_text().lower()
         assert "custom_call" not in gj_fn.lower(A[0], B[0], Q[0], R[0]).as_text()
         assert "lapack" not in jax.jit(jax.vmap(solve)).lower(A, B, Q, R).as_text().lower()
         # Forward mode vmaps the tangents: the unbatched primal may use LU, but no getrf is batched.
@@ -379,7 +381,8 @@ def test_unbatched_methods_match_the_elimination_and_stay_out_of_vmapped_program
         assert batch_dims and all(d == "0" for d in batch_dims), batch_dims
         text = jax.jit(jax.vmap(jax.jacfwd(P_of))).lower(A[:2], B[:2], Q[:2], R[:2]).as_text()
         assert "lapack" not in text.lower()
-        fns = {k: jax.jit(lambda *a, solve=solve, o=o: solve(*a, options=o)) for k, o in others.items()}
+        fns = {"default": default_fn, **{k: jax.jit(lambda *a, solve=solve, o=o: solve(*a, options=o))
+                                    for k, o in others.items()}}
         for i in range(6):
             b = gj_fn(A[i], B[i], Q[i], R[i])
             for a in (f(A[i], B[i], Q[i], R[i]) for f in fns.values()):
