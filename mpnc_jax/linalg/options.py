@@ -74,12 +74,13 @@ class RiccatiOptions(pytree.PyTreeNode):
         12 x 12 product, and solves by LAPACK LU; about as much to compile as ``"lu"``.
         ``"unrolled"``: the same, and the doubling's per-iteration solve an unrolled
         elimination, which XLA fuses too: faster again on jax 0.12 (not on 0.10), at
-        ~1-1.5 s more compile time per DARE in a program. Larger ``n``: both as ``"lu"``.
+        ~1.8-2.4 s more compile time for a flight program with one DARE (a choice for
+        controllers flown many times). Larger ``n``: both as ``"lu"``.
         ``"lu"``: LAPACK LU (``jnp.linalg.solve``, 3 calls per solve) and library
         products. ``"looped"``: the looped elimination (``lax.fori_loop``), the smallest
         program. Batched (vmapped) solves never use LU or the fused products: the chunked
         vmap rule swaps in the Gauss-Jordan per-item function, so no vmapped program holds
-        a batched ``getrf`` (the 2-thread CPU deadlock, ``solve.py``). The three agree to
+        a batched ``getrf`` (the 2-thread CPU deadlock, ``solve.py``). The four agree to
         round-off (not bit-identical); speeds in ``benchmarks/RESULTS.md``, session 16.
     """
 
