@@ -127,8 +127,8 @@ def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
     multiply-reduce, fused by XLA) or a bool, the ``unroll`` argument of :func:`gj_solve`
     (pure ``jnp``).
 
-    ``LU``, ``FUSED`` and ``UNROLLED`` are for *unbatched* programs only: it is what the per-item (single-solve)
-    function of a :func:`~mpnc_jax.linalg.batching.cpu_chunked` rule uses, which never
+    ``LU``, ``FUSED`` and ``UNROLLED`` are for *unbatched* programs only: they are what the
+    per-item (single-solve) function of a :func:`~mpnc_jax.linalg.batching.cpu_chunked` rule uses, which never
     runs under ``vmap`` (the rule replaces it by the batched function, whose solves are
     Gauss-Jordan): vmapped programs must not hold batched ``getrf`` calls (the 2-thread
     CPU deadlock of the module docstring). In an unbatched program one LU is 3 LAPACK
@@ -147,7 +147,7 @@ def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
 def small_matmul(X: jax.Array, Y: jax.Array, method) -> jax.Array:
     """``X @ Y`` of 2-D ``X`` (n, k) and ``Y`` (k, p) by the static ``method`` of :func:`small_solve`.
 
-    ``FUSED`` (unbatched programs of small matrices only): ``sum_k X[:, k, None] * Y[None, k, :]``,
+    ``FUSED`` or ``UNROLLED`` (unbatched programs of small matrices only): ``sum_k X[:, k, None] * Y[None, k, :]``,
     a broadcast multiply-reduce that XLA fuses with its neighbours. For 12 x 12 matrices
     in a single solve a chain of six such products ran 3-3.5x faster than six ``dot``
     calls, each of which is one library call of ~0.6-0.8 us on the 2-core CPU
