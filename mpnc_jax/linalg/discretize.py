@@ -27,7 +27,7 @@ from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS
-from mpnc_jax.linalg.solve import LU, UNBATCHED, small_solve
+from mpnc_jax.linalg.solve import lu_if_unbatched, small_solve
 from mpnc_jax.pytree import is_concrete
 
 __all__ = ["expm", "discretize", "MAX_SQUARINGS"]
@@ -84,7 +84,7 @@ def _expm_chunked(max_squarings: int):
         # LAPACK LU for any unbatched method: fused 16 x 16 products ran 2x slower than ``dot``
         # here (benchmarks/RESULTS.md, session 16)
         method = opts.solver_for(A.shape[-1], batched=False)
-        return _expm_primal(A, max_squarings, unroll=LU if method in UNBATCHED else method)
+        return _expm_primal(A, max_squarings, unroll=lu_if_unbatched(method))
 
     def batched(A):
         unroll = opts.unroll_for(A.shape[-1], batched=True)

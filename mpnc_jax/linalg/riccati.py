@@ -128,7 +128,7 @@ from mpnc_jax.linalg.lyapunov import (
     stein_linear,
 )
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
-from mpnc_jax.linalg.solve import LU, UNBATCHED, gj_solve, small_matmul, small_solve
+from mpnc_jax.linalg.solve import LU, UNBATCHED, gj_solve, lu_if_unbatched, small_matmul, small_solve
 from mpnc_jax.pytree import is_concrete
 
 __all__ = [
@@ -418,7 +418,7 @@ def _per_solve(unroll):
     """Method of an (m, m) solve done a few times per Riccati solve (gains, the cross-term
     reduction): LU in unbatched programs (only the doubling's per-iteration solve is
     worth an unrolled elimination there), else the caller's (unrolled in batches)."""
-    return LU if unroll in UNBATCHED else unroll
+    return lu_if_unbatched(unroll)
 
 
 def _gain(A, B, R, S, X, discrete, unroll=False):

@@ -144,6 +144,14 @@ def small_solve(A: jax.Array, B: jax.Array, method) -> jax.Array:
     return gj_solve(A, B, unroll=bool(method))
 
 
+def lu_if_unbatched(method):
+    """``LU`` where ``method`` is one of the unbatched methods (``UNBATCHED``), else ``method``
+    unchanged: the method of a solve that is done only a few times per program (a gain, a
+    Pade system), for which LU's three library calls beat an unrolled elimination and the
+    fused products of ``FUSED``/``UNROLLED`` buy nothing."""
+    return LU if method in UNBATCHED else method
+
+
 def small_matmul(X: jax.Array, Y: jax.Array, method) -> jax.Array:
     """``X @ Y`` of 2-D ``X`` (n, k) and ``Y`` (k, p) by the static ``method`` of :func:`small_solve`.
 
