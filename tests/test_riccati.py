@@ -202,6 +202,59 @@ def test_care_matches_scipy(kind, n, m):
         assert np.max(np.linalg.eigvals(A[i] - B[i] @ K[i]).real) < 0.0
 
 
+def _numpy_sda(A, B, Q, R, iters=30):
+    """Plain SDA in numpy (LAPACK solves): the relative increments ``d_k`` and the iterates."""
+    n = A.shape[0]
+    Ak, Gk, Hk = A, B @ np.linalg.solve(R, B.T), Q
+    d, Hs = [], []
+    for _ in range(iters):
+        Sol = np.linalg.solve(np.eye(n) + Gk @ Hk, np.concatenate([Ak, Gk], axis=1))
+        WA, WG = Sol[:, :n], Sol[:, n:]
+        D = Ak.T @ Hk @ WA
+        D = 0.5 * (D + D.T)
+        Gk = Gk + Ak @ WG @ Ak.T
+        Gk, Hk, Ak = 0.5 * (Gk + Gk.T), Hk + D, Ak @ WA
+        d.append(np.linalg.norm(D) / np.linalg.norm(Hk))
+        Hs.append(Hk)
+    return np.array(d), Hs
+
+
+def test_doubling_stops_one_iteration_early_where_quadratic_convergence_predicts_tol():
+    """The stopping test (``convergence.doubling_converged``): besides ``d_k <= tol``, it
+    stops where ``d_k <= sqrt(tol)`` and ``d_k^3 / d_k-1^2 <= tol``. Against a plain numpy
+    doubling run far past convergence: the solver stops no later than the plain rule, on
+    these classes one iteration earlier on most systems, and stopping there loses nothing:
+    the numpy iterate after that many iterations is within 10 tol of the fully converged
+    one (the truncation error), and the solver's P has an independent residual at
+    round-off and equals the converged iterate within 1e-10 relative (round-off times
+    cond(P), up to ~1e7 in the illcond class: observed up to 4e-13 there, ~1e-15 on c2d)."""
+    from mpnc_jax.linalg.convergence import doubling_converged
+
+    tol = 1e-14
+    # the rule itself, on increments the helicopter's flight DAREs and the c2d class show
+    assert bool(doubling_converged(2.2e-8, 1.0, 3.8e-4, tol))       # next ~7e-17: stop
+    assert not bool(doubling_converged(2.3e-6, 1.0, 3.7e-3, tol))   # next ~9e-13: go on
+    assert not bool(doubling_converged(2.0e-7, 1.0, 1.0, tol))      # d > sqrt(tol): go on
+    assert not bool(doubling_converged(1e-9, 1.0, 0.0, tol))        # one increment: no prediction
+    assert bool(doubling_converged(1e-15, 1.0, 0.0, tol))           # the plain rule
+    saved = []
+    for kind, n, m in (("c2d", 12, 4), ("random", 12, 4), ("c2d", 4, 2), ("illcond", 4, 2)):
+        A, B, Q, R = batch(dare_system, kind, 3000 + n, n, m, count=12)
+        sol = _vdare(A, B, Q, R)
+        assert np.all(np.asarray(sol.ok)), kind
+        for i in range(len(A)):
+            d, Hs = _numpy_sda(A[i], B[i], Q[i], R[i])
+            plain = int(np.argmax(d <= tol)) + 1          # iterations the plain rule takes
+            k = int(sol.iterations[i])
+            assert k <= plain, (kind, i, k, plain)
+            saved.append(plain - k)
+            assert _relerr(Hs[k - 1], Hs[-1]) <= 10 * tol, (kind, i, k, _relerr(Hs[k - 1], Hs[-1]))
+            P = np.asarray(sol.P[i])
+            assert _dare_relres(A[i], B[i], Q[i], R[i], P) < 1e-14, (kind, i)
+            assert _relerr(P, Hs[-1]) < 1e-10, (kind, i, _relerr(P, Hs[-1]))
+    assert np.mean(np.asarray(saved) == 1) >= 0.75, saved
+
+
 def test_single_eager_call_matches_vmapped_batch():
     A, B, Q, R = batch(dare_system, "c2d", 7, 4, 2)
     bsol = _vdare(A, B, Q, R)

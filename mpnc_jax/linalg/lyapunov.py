@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
+from mpnc_jax.linalg.convergence import doubling_converged, relative_increment
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.solve import small_solve
 
@@ -41,23 +42,29 @@ def _default_tol(dtype) -> float:
 
 
 def _smith(A: jax.Array, Q: jax.Array, maxiter: int) -> tuple[jax.Array, jax.Array]:
-    """Squared Smith iteration for ``X = A X A' + Q``. Returns (X, converged)."""
+    """Squared Smith iteration for ``X = A X A' + Q``. Returns (X, converged).
+
+    Stops at relative increment ``eps``, or one step earlier where the quadratic
+    convergence predicts the next increment below it
+    (:func:`~mpnc_jax.linalg.convergence.doubling_converged`)."""
     tol = _default_tol(A.dtype)
 
     def cond(c):
-        k, _, _, inc, nrm = c
-        return (k < maxiter) & (inc > tol * nrm) & jnp.isfinite(inc)
+        k, _, _, inc, nrm, prev = c
+        return (k < maxiter) & ~doubling_converged(inc, nrm, prev, tol) & jnp.isfinite(inc)
 
     def body(c):
-        k, M, Y, _, _ = c
+        k, M, Y, inc, nrm, _ = c
         D = M @ Y @ M.T
+        prev = jnp.where(k > 0, relative_increment(inc, nrm), jnp.zeros_like(inc))
         Y = Y + D
-        return k + 1, M @ M, Y, jnp.linalg.norm(D), jnp.linalg.norm(Y)
+        return k + 1, M @ M, Y, jnp.linalg.norm(D), jnp.linalg.norm(Y), prev
 
     big = jnp.asarray(jnp.finfo(A.dtype).max, A.dtype)  # 'not yet converged', finite
-    init = (jnp.asarray(0), A, Q, big, jnp.linalg.norm(Q))
-    _, _, Y, inc, nrm = lax.while_loop(cond, body, init)
-    converged = (inc <= tol * nrm) & jnp.isfinite(nrm)
+    zero = jnp.zeros((), A.dtype)
+    init = (jnp.asarray(0), A, Q, big, jnp.linalg.norm(Q), zero)
+    _, _, Y, inc, nrm, prev = lax.while_loop(cond, body, init)
+    converged = doubling_converged(inc, nrm, prev, tol) & jnp.isfinite(nrm)
     return Y, converged
 
 

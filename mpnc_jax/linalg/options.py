@@ -44,7 +44,9 @@ class RiccatiOptions(pytree.PyTreeNode):
 
     Attributes:
       maxiter: cap on doubling (SDA / SDA-C) iterations.
-      tol: relative increment at which the doubling stops; None: ``max(1e-14, 50 eps)``.
+      tol: relative increment at which the doubling stops, or one iteration earlier where
+        its quadratic convergence predicts the next increment below ``tol``
+        (``convergence.doubling_converged``); None: ``max(1e-14, 50 eps)``.
       newton_steps: Newton refinement steps after the doubling (residual-correction
         form; one takes ill-conditioned residuals from ~1e-10 to round-off).
       refine_tol: the refinement runs only where the doubling's normwise relative residual

@@ -120,6 +120,7 @@ import numpy as np
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
+from mpnc_jax.linalg.convergence import doubling_converged, relative_increment
 from mpnc_jax.linalg.lyapunov import (
     _lyap_item,
     _smith_nan,
@@ -378,19 +379,24 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
 
     ``A <- A W^-1 A``, ``G <- G + A W^-1 G A'``, ``H <- H + A' H W^-1 A`` with
     ``W = I + G H``; ``H -> X``. One (n, 2n) Gauss-Jordan solve per iteration.
+
+    Stops where :func:`~mpnc_jax.linalg.convergence.doubling_converged` says so: the
+    relative increment is at most ``tol``, or quadratic convergence predicts the next one
+    (about the error left) to be; the second saves the last iteration, which otherwise only
+    confirms convergence.
     """
     n = A0.shape[0]
     eye = jnp.eye(n, dtype=A0.dtype)
 
     def cond(c):
-        k, _, _, _, inc, nrm = c
-        return (k < maxiter) & (inc > tol * nrm) & jnp.isfinite(inc)
+        k, _, _, _, inc, nrm, prev = c
+        return (k < maxiter) & ~doubling_converged(inc, nrm, prev, tol) & jnp.isfinite(inc)
 
     def mm(X, Y):
         return small_matmul(X, Y, unroll)
 
     def body(c):
-        k, Ak, Gk, Hk, _, _ = c
+        k, Ak, Gk, Hk, inc, nrm, _ = c
         W = eye + mm(Gk, Hk)
         Sol = small_solve(W, jnp.concatenate([Ak, Gk], axis=1), unroll)
         WA, WG = Sol[:, :n], Sol[:, n:]
@@ -398,12 +404,14 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
         Hn = Hk + D
         Gn = _sym(Gk + mm(mm(Ak, WG), Ak.T))
         An = mm(Ak, WA)
-        return k + 1, An, Gn, Hn, jnp.linalg.norm(D), jnp.linalg.norm(Hn)
+        prev = jnp.where(k > 0, relative_increment(inc, nrm), jnp.zeros_like(inc))
+        return k + 1, An, Gn, Hn, jnp.linalg.norm(D), jnp.linalg.norm(Hn), prev
 
     big = jnp.asarray(jnp.finfo(A0.dtype).max, A0.dtype)
-    init = (jnp.asarray(0, jnp.int32), A0, G0, H0, big, jnp.linalg.norm(H0))
-    k, _, _, H, inc, nrm = lax.while_loop(cond, body, init)
-    converged = (inc <= tol * nrm) & jnp.all(jnp.isfinite(H))
+    zero = jnp.zeros((), A0.dtype)
+    init = (jnp.asarray(0, jnp.int32), A0, G0, H0, big, jnp.linalg.norm(H0), zero)
+    k, _, _, H, inc, nrm, prev = lax.while_loop(cond, body, init)
+    converged = doubling_converged(inc, nrm, prev, tol) & jnp.all(jnp.isfinite(H))
     return H, k, converged
 
 
