@@ -77,6 +77,43 @@ def test_discretize_matches_cont2discrete():
         np.testing.assert_allclose(Gamma, Gr, rtol=1e-12, atol=1e-14)
 
 
+def test_discretize_balances_a_large_input_block():
+    """``discretize`` scales ``B`` by a power of two before the exponential (a diagonal
+    similarity of the augmented matrix), so a large input block costs no squarings: for the
+    helicopter's design model (dt = 0.097 s, ``||A dt||_1 ~ 3.4``, ``||B dt||_1 ~ 29``) the
+    exponential needs none instead of three. Checked: agreement with scipy's ZOH as the
+    input block grows by 12 decades, Gamma exactly (bitwise) linear in power-of-two
+    scalings of B and Phi bitwise unchanged by them (the old augmented exponential squared
+    once more per doubling of B, changing both at round-off), and the gradient in B."""
+    import importlib
+
+    D = importlib.import_module("mpnc_jax.linalg.discretize")
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(12, 12)) * 3.0
+    B = rng.normal(size=(12, 4))
+    dt = 0.097
+    for scale in (1.0, 30.0, 1e3, 1e6, 1e12):
+        Phi, Gamma = discretize(A, scale * B, dt)
+        Pr, Gr, *_ = cont2discrete((A, scale * B, np.eye(12), np.zeros((12, 4))), dt, method="zoh")
+        np.testing.assert_allclose(Phi, Pr, rtol=1e-12, atol=1e-14 * np.abs(Pr).max())
+        np.testing.assert_allclose(Gamma, Gr, rtol=1e-11, atol=1e-14 * np.abs(Gr).max())
+    P1, G1 = discretize(A, 64.0 * B, dt)
+    for k in (7, 10, 20):
+        Pk, Gk = discretize(A, 2.0 ** k * B, dt)
+        assert np.array_equal(np.asarray(Pk), np.asarray(P1))
+        assert np.array_equal(np.asarray(Gk), np.asarray(G1) * 2.0 ** (k - 6))
+    # the augmented matrix the exponential sees needs only A's squarings
+    Ad, Bd = jnp.asarray(A * dt), jnp.asarray(1e6 * B * dt)
+    c = D._input_scale(jnp.asarray(A), jnp.asarray(1e6 * B), dt)
+    M = jnp.block([[Ad, c * Bd], [jnp.zeros((4, 16))]])
+    assert int(D._scaling(M, 20)) == int(D._scaling(Ad, 20))
+    # gradient in B (linear map; the scale is piecewise constant): against the exact one
+    W = rng.normal(size=(12, 4))
+    gB = jax.grad(lambda B: jnp.sum(W * discretize(A, B, dt)[1]))(1e3 * B)
+    Ph, Gh, *_ = cont2discrete((A, np.eye(12), np.eye(12), np.zeros((12, 12))), dt, method="zoh")
+    np.testing.assert_allclose(gB, Gh.T @ W, rtol=1e-10, atol=1e-12 * np.abs(Gh.T @ W).max())
+
+
 def test_discretize_gradient_vs_fd():
     rng = np.random.default_rng(2)
     A = rng.normal(size=(3, 3))

@@ -160,7 +160,9 @@ def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
 
     Uses Van Loan's augmented exponential
     ``expm([[A, B], [0, 0]] dt) = [[Phi, Gamma], [0, I]]``, so that with ``u``
-    held constant over the step ``x[k+1] = Phi x[k] + Gamma u[k]``.
+    held constant over the step ``x[k+1] = Phi x[k] + Gamma u[k]``. ``B`` enters scaled
+    by a power of two (:func:`_input_scale`, exact), so that a large input block costs
+    the exponential no squarings beyond those ``A dt`` needs.
 
     Args:
       A: (n, n) continuous-time state matrix (1/s).
@@ -185,7 +187,28 @@ def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
     if is_concrete(dt) and not float(dt) > 0:
         raise ValueError(f"discretize: dt must be > 0, got {dt}")
     n, m = B.shape
-    top = jnp.concatenate([A, B], axis=1).astype(dtype)
+    A, B = A.astype(dtype), B.astype(dtype)
+    c = _input_scale(A, B, dt)
+    top = jnp.concatenate([A, c * B], axis=1)
     M = jnp.concatenate([top, jnp.zeros((m, n + m), dtype)], axis=0)
     E = expm(M * jnp.asarray(dt, dtype))
-    return E[:n, :n], E[:n, n:]
+    return E[:n, :n], E[:n, n:] / c
+
+
+def _input_scale(A: jax.Array, B: jax.Array, dt) -> jax.Array:
+    """A power of two ``c <= 1`` that brings ``||c B dt||_1`` down to at most ``theta_13 / 2``.
+
+    ``[[A, cB], [0, 0]]`` is a diagonal similarity of ``[[A, B], [0, 0]]``, so its exponential
+    is ``[[Phi, c Gamma], [0, I]]`` exactly, and dividing by a power of two is exact. The
+    scaling-and-squaring then needs only the squarings ``A dt`` itself needs: for the
+    helicopter's design model (``dt = 0.097 s``, ``||A dt||_1 ~ 3.4``, ``||B dt||_1 ~ 29``)
+    none instead of three. It depends on ``B`` and ``dt`` only (``A`` is unused), so a
+    loop over states with a fixed ``B`` computes it once. Not differentiated.
+    """
+    del A
+    dt = lax.stop_gradient(jnp.asarray(dt, B.dtype))
+    ratio = jnp.max(jnp.sum(jnp.abs(lax.stop_gradient(B)), axis=0)) * jnp.abs(dt) / (0.5 * _THETA13)
+    k = jnp.where(jnp.isfinite(ratio) & (ratio > 1.0), jnp.ceil(jnp.log2(jnp.where(ratio > 1.0, ratio, 1.0))), 0.0)
+    # ldexp, not exp2: an exact power of two (exp2 of XLA:CPU is exp(k ln 2), not always exact)
+    cap = float(jnp.finfo(B.dtype).maxexp - 2)      # c stays a normal number (float32 too)
+    return jnp.ldexp(jnp.ones((), B.dtype), -jnp.minimum(k, cap).astype(jnp.int32))
