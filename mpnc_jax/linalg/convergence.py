@@ -20,12 +20,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["doubling_converged", "relative_increment"]
+__all__ = ["doubling_converged", "previous_increment"]
 
 
-def relative_increment(inc: jax.Array, nrm: jax.Array) -> jax.Array:
-    """``inc / nrm`` (0 where ``nrm`` is 0 and ``inc`` too), the ``prev`` of :func:`doubling_converged`."""
+def _relative(inc: jax.Array, nrm: jax.Array) -> jax.Array:
+    """``inc / nrm`` (0 where ``nrm`` is 0 and ``inc`` too)."""
     return inc / jnp.maximum(nrm, jnp.finfo(jnp.result_type(nrm)).tiny)
+
+
+def previous_increment(k: jax.Array, inc: jax.Array, nrm: jax.Array) -> jax.Array:
+    """The ``prev`` of :func:`doubling_converged` for the iteration a loop body is about to
+    do: the relative increment ``inc / nrm`` of the carried (last) iteration, or 0 at the
+    first iteration (``k == 0``), whose carried ``inc`` is the loop's "not yet" placeholder."""
+    return jnp.where(k > 0, _relative(inc, nrm), jnp.zeros_like(inc))
 
 
 def doubling_converged(inc: jax.Array, nrm: jax.Array, prev: jax.Array, tol: float) -> jax.Array:
@@ -34,7 +41,7 @@ def doubling_converged(inc: jax.Array, nrm: jax.Array, prev: jax.Array, tol: flo
     Args:
       inc: () norm of the last increment.
       nrm: () norm of the new iterate.
-      prev: () the previous *relative* increment (:func:`relative_increment`), 0 before the
+      prev: () the previous *relative* increment (:func:`previous_increment`), 0 before the
         second iteration (one increment alone predicts nothing).
       tol: static relative tolerance.
 
@@ -42,6 +49,6 @@ def doubling_converged(inc: jax.Array, nrm: jax.Array, prev: jax.Array, tol: flo
       () bool: ``inc <= tol nrm``, or ``d <= sqrt(tol)`` and ``d^3 <= tol prev^2`` with
       ``d = inc / nrm``.
     """
-    d = relative_increment(inc, nrm)
+    d = _relative(inc, nrm)
     predicted = (d <= float(np.sqrt(tol))) & (d * d * d <= tol * prev * prev)
     return (inc <= tol * nrm) | predicted

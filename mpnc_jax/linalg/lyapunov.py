@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
-from mpnc_jax.linalg.convergence import doubling_converged, relative_increment
+from mpnc_jax.linalg.convergence import doubling_converged, previous_increment
 from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.linalg.solve import small_solve
 
@@ -56,7 +56,7 @@ def _smith(A: jax.Array, Q: jax.Array, maxiter: int) -> tuple[jax.Array, jax.Arr
     def body(c):
         k, M, Y, inc, nrm, _ = c
         D = M @ Y @ M.T
-        prev = jnp.where(k > 0, relative_increment(inc, nrm), jnp.zeros_like(inc))
+        prev = previous_increment(k, inc, nrm)
         Y = Y + D
         return k + 1, M @ M, Y, jnp.linalg.norm(D), jnp.linalg.norm(Y), prev
 

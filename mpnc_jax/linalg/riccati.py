@@ -120,7 +120,7 @@ import numpy as np
 from jax import lax
 
 from mpnc_jax.linalg.batching import cpu_chunked
-from mpnc_jax.linalg.convergence import doubling_converged, relative_increment
+from mpnc_jax.linalg.convergence import doubling_converged, previous_increment
 from mpnc_jax.linalg.lyapunov import (
     _lyap_item,
     _smith_nan,
@@ -404,7 +404,7 @@ def _sda(A0, G0, H0, tol, maxiter, unroll):
         Hn = Hk + D
         Gn = _sym(Gk + mm(mm(Ak, WG), Ak.T))
         An = mm(Ak, WA)
-        prev = jnp.where(k > 0, relative_increment(inc, nrm), jnp.zeros_like(inc))
+        prev = previous_increment(k, inc, nrm)
         return k + 1, An, Gn, Hn, jnp.linalg.norm(D), jnp.linalg.norm(Hn), prev
 
     big = jnp.asarray(jnp.finfo(A0.dtype).max, A0.dtype)
@@ -422,13 +422,6 @@ def _once(unroll):
     return LU if unroll in UNBATCHED else False
 
 
-def _per_solve(unroll):
-    """Method of an (m, m) solve done a few times per Riccati solve (gains, the cross-term
-    reduction): LU in unbatched programs (only the doubling's per-iteration solve is
-    worth an unrolled elimination there), else the caller's (unrolled in batches)."""
-    return lu_if_unbatched(unroll)
-
-
 def _gain(A, B, R, S, X, discrete, unroll=False):
     """DARE ``K = (R + B'XB)^-1 (B'XA + S')``; CARE ``K = R^-1 (B'X + S')``; (m, n)."""
     if discrete:
@@ -440,7 +433,7 @@ def _gain(A, B, R, S, X, discrete, unroll=False):
         M = R
     if S is not None:
         rhs = rhs + S.T
-    return small_solve(M, rhs, _per_solve(unroll))
+    return small_solve(M, rhs, lu_if_unbatched(unroll))
 
 
 def _weight(Q, R, S, K, method=False):
@@ -456,8 +449,8 @@ def _reduce_cross(A, B, Q, R, S, unroll):
     """``(A - B R^-1 S', B R^-1 B', Q - S R^-1 S')``."""
     n = A.shape[0]
     if S is None:
-        return A, _sym(small_matmul(B, small_solve(R, B.T, _per_solve(unroll)), unroll)), _sym(Q)
-    Z = small_solve(R, jnp.concatenate([B.T, S.T], axis=1), _per_solve(unroll))
+        return A, _sym(small_matmul(B, small_solve(R, B.T, lu_if_unbatched(unroll)), unroll)), _sym(Q)
+    Z = small_solve(R, jnp.concatenate([B.T, S.T], axis=1), lu_if_unbatched(unroll))
     RiB, RiS = Z[:, :n], Z[:, n:]
     return (A - small_matmul(B, RiS, unroll), _sym(small_matmul(B, RiB, unroll)),
             _sym(Q - small_matmul(S, RiS, unroll)))
