@@ -104,7 +104,7 @@ def test_discretize_balances_a_large_input_block():
         assert np.array_equal(np.asarray(Gk), np.asarray(G1) * 2.0 ** (k - 6))
     # the augmented matrix the exponential sees needs only A's squarings
     Ad, Bd = jnp.asarray(A * dt), jnp.asarray(1e6 * B * dt)
-    c = D._input_scale(jnp.asarray(A), jnp.asarray(1e6 * B), dt)
+    c = D._input_scale(jnp.asarray(1e6 * B), dt)
     M = jnp.block([[Ad, c * Bd], [jnp.zeros((4, 16))]])
     assert int(D._scaling(M, 20)) == int(D._scaling(Ad, 20))
     # gradient in B (linear map; the scale is piecewise constant): against the exact one

@@ -188,24 +188,24 @@ def discretize(A: jax.Array, B: jax.Array, dt) -> tuple[jax.Array, jax.Array]:
         raise ValueError(f"discretize: dt must be > 0, got {dt}")
     n, m = B.shape
     A, B = A.astype(dtype), B.astype(dtype)
-    c = _input_scale(A, B, dt)
+    c = _input_scale(B, dt)
     top = jnp.concatenate([A, c * B], axis=1)
     M = jnp.concatenate([top, jnp.zeros((m, n + m), dtype)], axis=0)
     E = expm(M * jnp.asarray(dt, dtype))
     return E[:n, :n], E[:n, n:] / c
 
 
-def _input_scale(A: jax.Array, B: jax.Array, dt) -> jax.Array:
+def _input_scale(B: jax.Array, dt) -> jax.Array:
     """A power of two ``c <= 1`` that brings ``||c B dt||_1`` down to at most ``theta_13 / 2``.
 
     ``[[A, cB], [0, 0]]`` is a diagonal similarity of ``[[A, B], [0, 0]]``, so its exponential
     is ``[[Phi, c Gamma], [0, I]]`` exactly, and dividing by a power of two is exact. The
     scaling-and-squaring then needs only the squarings ``A dt`` itself needs: for the
     helicopter's design model (``dt = 0.097 s``, ``||A dt||_1 ~ 3.4``, ``||B dt||_1 ~ 29``)
-    none instead of three. It depends on ``B`` and ``dt`` only (``A`` is unused), so a
-    loop over states with a fixed ``B`` computes it once. Not differentiated.
+    none instead of three. It depends on ``B`` and ``dt`` only (not on ``A``: a version
+    that did made the SDRE flight program slower), so a loop over states with a fixed ``B``
+    computes it once. Not differentiated.
     """
-    del A
     dt = lax.stop_gradient(jnp.asarray(dt, B.dtype))
     ratio = jnp.max(jnp.sum(jnp.abs(lax.stop_gradient(B)), axis=0)) * jnp.abs(dt) / (0.5 * _THETA13)
     k = jnp.where(jnp.isfinite(ratio) & (ratio > 1.0), jnp.ceil(jnp.log2(jnp.where(ratio > 1.0, ratio, 1.0))), 0.0)
