@@ -30,6 +30,11 @@ REGISTRY: dict[str, str] = {
     "ilqr": "benchmarks.ilqr",
 }
 
+#: Benchmarks of wide batched flights, which keep XLA:CPU's default small-loop threshold: with
+#: ``mpnc_jax.xla_cpu.hoist_small_loops`` 1024 SDRE flights ran slower on jaxlib 0.10 (33.5-35.9 s
+#: against 31.0-31.4 s). The others set it, as the ``mpnc`` commands that fly single flights do.
+BATCHED = ("montecarlo", "distributed")
+
 
 def _common_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
@@ -82,6 +87,10 @@ def main(argv=None) -> int:
     if args.name is None:
         parser.error("give a benchmark name: " + ", ".join(REGISTRY))
 
+    from mpnc_jax.xla_cpu import hoist_small_loops
+
+    if args.name not in BATCHED:   # before JAX starts its CPU client (jaxlib < 0.12); in the report's env
+        hoist_small_loops()
     if args.cpu_devices is not None:
         import jax
 
@@ -111,7 +120,8 @@ def main(argv=None) -> int:
     report["peak_rss_mb"] = _common.peak_rss_mb()
     m = report["machine"]
     print(f"# {args.name}{' (quick)' if args.quick else ''}: {m['cpu']}, {m['cores']} cores, "
-          f"jax {m['jax']} ({m['backend']}), scipy {m['scipy']}, {m['date_utc']}")
+          f"jax {m['jax']} ({m['backend']}), scipy {m['scipy']}, {m['date_utc']}"
+          + (f", XLA_FLAGS={m['env']['XLA_FLAGS']}" if m["env"].get("XLA_FLAGS") else ""))
     print()
     print(_common.markdown_table(report["rows"], report["columns"]))
     for note in report.get("notes", []):

@@ -41,6 +41,12 @@ import time
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASHED = 0, 1, 2, 3
 
+#: Commands whose process sets XLA:CPU's small-loop hoisting (``mpnc_jax.xla_cpu``): they fly
+#: single flights, which ran faster with it on jaxlib 0.10. ``montecarlo`` flies wide batches,
+#: which ran slower with it (1024 SDRE flights: 33.5-35.9 s against 31.0-31.4 s), and
+#: ``sweep`` (a batch of speeds) was not measured: both keep XLA's default.
+SINGLE_FLIGHT_COMMANDS = ("trim", "fly", "compare")
+
 EPILOG = ("exit status: 0 done; 1 failed (e.g. trim did not converge); 2 usage error (nothing run); "
           "3 done but a flight crashed (fly, compare). Cache: --cache-dir / --no-cache / MPNC_CACHE_DIR.")
 
@@ -209,6 +215,8 @@ def setup_jax(a, status: Status) -> None:
     from mpnc_jax.compile import use_executable_store
 
     mpnc_jax.enable_x64()
+    if getattr(a, "xla_hoist", None):
+        status(f"XLA:CPU: small loops compiled whole ({a.xla_hoist}; mpnc_jax.xla_cpu)")
     a.plant_cache = None
     use_executable_store(None)
     cache = None if a.no_cache else (a.cache_dir or default_cache_dir())
@@ -891,6 +899,11 @@ def main(argv=None) -> int:
         return int(ex.code or 0)
     a.argv = argv
     status.enabled = not a.quiet
+    from mpnc_jax.xla_cpu import hoist_small_loops
+
+    # before any JAX computation starts the CPU client (jaxlib < 0.12 only; mpnc_jax.xla_cpu),
+    # for the commands that fly single flights (measured faster); not for the batched ones
+    a.xla_hoist = hoist_small_loops() if a.cmd in SINGLE_FLIGHT_COMMANDS else None
     sub = f"mpnc {a.cmd}"
     try:
         _validate(a)

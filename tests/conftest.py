@@ -24,6 +24,13 @@ results differ at round-off, which every test's tolerance already allows (the su
 at both levels). Users' programs compile at XLA's default; to run the suite that way,
 ``XLA_FLAGS=--xla_backend_optimization_level=3 python -m pytest`` (README, "Heavier
 checks").
+
+XLA:CPU's small-loop hoisting is set for the whole session, as ``mpnc fly`` sets it for its
+process (``mpnc_jax.xla_cpu.hoist_small_loops``: on jaxlib < 0.12 only), so the test process
+and every subprocess (CLI runs, notebooks, multi-process jobs) compile alike, whichever test
+runs first; otherwise an in-process ``cli.main`` that happened to run before the first JAX
+computation of a worker would set it for that worker only. (``mpnc montecarlo`` runs without
+it outside the suite: the difference is speed, and results at round-off.)
 """
 import atexit
 import contextlib
@@ -42,6 +49,10 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 
 import jax  # noqa: E402  (after the cache settings, which JAX reads at import)
 import pytest  # noqa: E402
+
+from mpnc_jax.xla_cpu import hoist_small_loops  # noqa: E402
+
+hoist_small_loops()   # before any JAX computation of the session (see the docstring)
 
 
 @pytest.fixture(autouse=True, scope="module")

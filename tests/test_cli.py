@@ -7,8 +7,9 @@ import sys
 
 import numpy as np
 import pytest
+from hoisting import env_without_hoisting
 
-from mpnc_jax import cli
+from mpnc_jax import cli, xla_cpu
 
 
 class WorkStarted(Exception):
@@ -65,15 +66,20 @@ def test_a_cli_process_writes_and_reuses_the_persistent_cache(tmp_path):
     # a fresh process (JAX fixes its cache at the first compile, so not in-process)
     cache = tmp_path / "cache"
     cmd = [sys.executable, "-m", "mpnc_jax.cli", "trim", "--json", "--cache-dir", str(cache)]   # flag beats env
-    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    # without the session's hoisting flag (conftest), which the CLI sets for its own process
+    # where the jaxlib needs it (and says so)
+    env = env_without_hoisting()
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
     assert f"compilation cache: {cache}" in first.stderr
+    needs = xla_cpu._jaxlib_version() < xla_cpu._HOISTS_BY_DEFAULT
+    assert ("XLA:CPU: small loops compiled whole" in first.stderr) == needs, first.stderr[-2000:]
     entries = set(os.listdir(cache / "jax"))
     assert entries                                   # the compiled programs were written
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert second.returncode == 0 and json.loads(second.stdout) == json.loads(first.stdout)
     assert set(os.listdir(cache / "jax")) == entries   # reused: nothing new to compile
-    off = subprocess.run(cmd[:-2] + ["--no-cache"], capture_output=True, text=True, timeout=600)
+    off = subprocess.run(cmd[:-2] + ["--no-cache"], capture_output=True, text=True, timeout=600, env=env)
     assert off.returncode == 0 and "compilation cache: off" in off.stderr
 
 
@@ -135,6 +141,23 @@ def test_bad_arguments_fail_with_one_line_before_any_work(argv, msg, tmp_path, c
     lines = cap.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"mpnc {argv[0]}: error: "), cap.err
     assert cap.out == ""
+
+
+@pytest.mark.parametrize("argv,hoists", [
+    (["trim", "--altitude", "nan"], True),
+    (["fly", "--controller", "sdre", "--speed", "-3"], True),
+    (["compare", "--controllers", ""], True),
+    (["sweep", "--speeds", "abc"], False),
+    (["montecarlo", "--controller", "sdre", "--n", "2", "--wind", "gale", "--out", "{tmp}/mc"], False),
+])
+def test_only_the_single_flight_commands_set_xla_cpu_hoisting(argv, hoists, tmp_path, monkeypatch, no_work):
+    from mpnc_jax import xla_cpu as module
+
+    calls = []
+    monkeypatch.setattr(module, "hoist_small_loops", lambda *a, **k: calls.append(a) or None)
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert cli.main(argv) == cli.EXIT_USAGE
+    assert bool(calls) == hoists
 
 
 def test_the_entry_point_prints_no_traceback(tmp_path):
