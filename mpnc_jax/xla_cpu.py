@@ -36,6 +36,7 @@ helicopter's SDRE flight cost: 2714.732417407275 against ...2733).
 from __future__ import annotations
 
 import os
+import re
 from typing import MutableMapping
 
 __all__ = ["HOIST_OPTION", "HOIST_BYTES", "hoist_small_loops"]
@@ -50,14 +51,17 @@ _HOISTS_BY_DEFAULT = (0, 12)
 
 
 def _jaxlib_version() -> tuple[int, ...]:
+    """The leading numbers of jaxlib's version: '0.10.2' -> (0, 10, 2), '0.12.0.dev2026' -> (0, 12, 0)."""
     import jaxlib.version
 
     parts = []
     for p in jaxlib.version.__version__.split(".")[:3]:
-        digits = "".join(c for c in p if c.isdigit())
-        if not digits:
+        m = re.match(r"\d+", p)
+        if m is None:
             break
-        parts.append(int(digits))
+        parts.append(int(m.group()))
+        if m.end() < len(p):   # '0rc1': a pre-release tag ends the number
+            break
     return tuple(parts)
 
 
@@ -76,8 +80,8 @@ def hoist_small_loops(nbytes: int = HOIST_BYTES, environ: MutableMapping[str, st
     Sets ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=<nbytes>`` in
     ``environ`` (default ``os.environ``: this process and the processes it starts), appended to
     any flags already there, on jaxlib < 0.12 only, if no ``xla_backend_extra_options`` is set
-    yet and (for ``os.environ``) no JAX backend has started. Call it before the first JAX
-    computation; importing jax first is fine.
+    yet and (where ``environ`` is ``os.environ``) no JAX backend of this process has started.
+    Call it before the first JAX computation; importing jax first is fine.
 
     Returns the flag it added, or None where it changed nothing (see the module docstring).
     """
@@ -87,7 +91,7 @@ def hoist_small_loops(nbytes: int = HOIST_BYTES, environ: MutableMapping[str, st
     flags = env.get("XLA_FLAGS", "")
     if "xla_backend_extra_options" in flags or _jaxlib_version() >= _HOISTS_BY_DEFAULT:
         return None
-    if environ is None and _backends_started():
+    if env is os.environ and _backends_started():
         return None
     flag = f"--xla_backend_extra_options={HOIST_OPTION}={nbytes}"
     env["XLA_FLAGS"] = f"{flags} {flag}".strip()

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from hoisting import FLAG, env_without_hoisting
+from hoisting import FLAG, env_without_hoisting, users_backend_options
 
 from mpnc_jax import xla_cpu
 
@@ -37,13 +37,26 @@ def test_nothing_is_set_on_a_jaxlib_that_hoists_by_default(monkeypatch):
     assert xla_cpu.hoist_small_loops(environ=env) is None and env == {}
 
 
-def test_too_late_once_the_backends_exist(old_jaxlib):
+def test_too_late_once_the_backends_exist(old_jaxlib, monkeypatch):
     import jax.numpy as jnp
 
     jnp.ones(1).block_until_ready()           # this process's CPU client exists now
+    # without the session's flag (conftest), so that only the backends check can refuse
+    monkeypatch.setenv("XLA_FLAGS", env_without_hoisting()["XLA_FLAGS"])
     before = dict(os.environ)
     assert xla_cpu.hoist_small_loops() is None
+    assert xla_cpu.hoist_small_loops(environ=os.environ) is None   # os.environ passed explicitly
     assert dict(os.environ) == before
+    assert xla_cpu.hoist_small_loops(environ={}) == FLAG           # another mapping: not this process's
+
+
+@pytest.mark.parametrize("version,parsed", [("0.10.2", (0, 10, 2)), ("0.12.0.dev20260101", (0, 12, 0)),
+                                            ("0.11.0rc1", (0, 11, 0)), ("1.0rc1", (1, 0))])
+def test_the_jaxlib_version_is_read_by_its_leading_numbers(version, parsed, monkeypatch):
+    import jaxlib.version
+
+    monkeypatch.setattr(jaxlib.version, "__version__", version)
+    assert xla_cpu._jaxlib_version() == parsed
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "65536"])
@@ -77,6 +90,7 @@ def _hoisted_loops(mode: str) -> int:
 
 
 @pytest.mark.timeout(600)
+@users_backend_options
 def test_a_process_that_calls_it_first_compiles_small_loops_whole():
     """Fresh processes (XLA reads the flag when its CPU client starts): with the call, the loop
     is one compiled function (XLA marks it ``xla_cpu_small_call``) on the running jaxlib,
