@@ -30,9 +30,9 @@ REGISTRY: dict[str, str] = {
     "ilqr": "benchmarks.ilqr",
 }
 
-#: Benchmarks of wide batched flights, which keep XLA:CPU's default small-loop threshold: with
-#: ``mpnc_jax.xla_cpu.hoist_small_loops`` 1024 SDRE flights ran slower on jaxlib 0.10 (33.5-35.9 s
-#: against 31.0-31.4 s). The others set it, as the ``mpnc`` commands that fly single flights do.
+#: Benchmarks of wide batched flights, which keep XLA:CPU's default small-loop threshold (they
+#: ran slower with ``mpnc_jax.xla_cpu.hoist_small_loops``: its docstring). The others set it, as
+#: the ``mpnc`` commands that fly single flights do.
 BATCHED = ("montecarlo", "distributed")
 
 

@@ -41,11 +41,9 @@ import time
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_CRASHED = 0, 1, 2, 3
 
-#: Commands whose process sets XLA:CPU's small-loop hoisting (``mpnc_jax.xla_cpu``): they fly
-#: single flights, which ran faster with it on jaxlib 0.10. ``montecarlo`` flies wide batches,
-#: which ran slower with it (1024 SDRE flights: 33.5-35.9 s against 31.0-31.4 s), and
-#: ``sweep`` (a batch of 18 speeds) ran no faster (19.2 / 9.7 s cold / warm against 20.2 / 9.9
-#: s): both keep XLA's default.
+#: Commands whose process sets XLA:CPU's small-loop hoisting (``mpnc_jax.xla_cpu``, whose
+#: docstring has the measurements): they fly single flights, which ran faster with it on
+#: jaxlib 0.10; ``montecarlo`` and ``sweep`` fly batches, which did not, and keep XLA's default.
 SINGLE_FLIGHT_COMMANDS = ("trim", "fly", "compare")
 
 EPILOG = ("exit status: 0 done; 1 failed (e.g. trim did not converge); 2 usage error (nothing run); "

@@ -4,9 +4,9 @@ XLA:CPU runs a while loop (a ``lax.scan``, ``fori_loop`` or ``while_loop``) in o
 ways. By default each iteration is a sequence of runtime "thunks", one dispatch per kernel.
 A loop that holds no library call (no LAPACK call; observed: no ``dot`` either) and whose
 cost analysis reads fewer bytes than ``xla_cpu_small_while_loop_byte_threshold`` is instead
-compiled into one function (``xla_cpu_small_call``), which saves that per-kernel dispatch. mpnc_jax's flights are loops
-of small kernels (the truth plant's RK4 stages, the Riccati doubling of 12 x 12 matrices), so
-which way they run matters.
+compiled into one function (``xla_cpu_small_call``), which saves that per-kernel dispatch.
+mpnc_jax's flights are loops of small kernels (the truth plant's RK4 stages, the Riccati
+doubling of 12 x 12 matrices), so which way they run matters.
 
 jaxlib 0.10.2 (what pip installs on Python 3.11) leaves those loops to the thunk runtime;
 jaxlib 0.12.1 (Python 3.12+) hoists them with its defaults. With the threshold at 64 KiB,
@@ -20,9 +20,11 @@ CPU client. So the library never sets it (importing mpnc_jax changes no global s
 the ``mpnc`` commands that fly single flights (``trim``, ``fly``, ``compare``) and ``python -m
 benchmarks`` (but its Monte-Carlo ones), which own their process, call :func:`hoist_small_loops`
 at start-up. Wide batches are another matter: 1024 SDRE Monte-Carlo flights ran *slower* with
-it on jaxlib 0.10.2 (33.5-35.9 s against 31.0-31.4 s), so ``montecarlo`` and ``sweep`` keep
-XLA's default. In a script of your own that flies single flights on jaxlib < 0.12, call it
-before the first JAX computation, or set the variable yourself::
+it on jaxlib 0.10.2 (33.5-35.9 s against 31.0-31.4 s), and ``mpnc sweep`` (18 speeds as
+vmapped batches) gained nothing (19.2 / 9.7 s cold / warm without, 20.2 / 9.9 s with), so
+``montecarlo`` and ``sweep`` keep XLA's default. In a script of your own that flies single
+flights on jaxlib < 0.12, call it before the first JAX computation, or set the variable
+yourself::
 
     XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536
 
@@ -39,8 +41,10 @@ import os
 import re
 from typing import MutableMapping
 
-__all__ = ["HOIST_OPTION", "HOIST_BYTES", "hoist_small_loops"]
+__all__ = ["HOIST_OPTION", "HOIST_BYTES", "hoist_flag", "hoist_small_loops", "users_own_setting"]
 
+#: The ``XLA_FLAGS`` flag that carries XLA's backend options (the threshold is one of them).
+EXTRA_OPTIONS = "xla_backend_extra_options"
 #: The key of ``--xla_backend_extra_options`` that sets XLA:CPU's small-loop threshold (bytes).
 HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 #: The threshold set by :func:`hoist_small_loops`, bytes. On jaxlib 0.10.2 the helicopter's SDRE
@@ -63,6 +67,17 @@ def _jaxlib_version() -> tuple[int, ...]:
         if m.end() < len(p):   # '0rc1': a pre-release tag ends the number
             break
     return tuple(parts)
+
+
+def hoist_flag(nbytes: int = HOIST_BYTES) -> str:
+    """The ``XLA_FLAGS`` entry that sets the small-loop threshold to ``nbytes``."""
+    return f"--{EXTRA_OPTIONS}={HOIST_OPTION}={nbytes}"
+
+
+def users_own_setting(flags: str) -> bool:
+    """Whether ``flags`` (an ``XLA_FLAGS`` value) already names the backend options: the
+    user's own setting, which :func:`hoist_small_loops` leaves alone."""
+    return EXTRA_OPTIONS in flags
 
 
 def _backends_started() -> bool:
@@ -89,10 +104,10 @@ def hoist_small_loops(nbytes: int = HOIST_BYTES, environ: MutableMapping[str, st
         raise ValueError(f"hoist_small_loops: nbytes must be a non-negative int, got {nbytes!r}")
     env = os.environ if environ is None else environ
     flags = env.get("XLA_FLAGS", "")
-    if "xla_backend_extra_options" in flags or _jaxlib_version() >= _HOISTS_BY_DEFAULT:
+    if users_own_setting(flags) or _jaxlib_version() >= _HOISTS_BY_DEFAULT:
         return None
     if env is os.environ and _backends_started():
         return None
-    flag = f"--xla_backend_extra_options={HOIST_OPTION}={nbytes}"
+    flag = hoist_flag(nbytes)
     env["XLA_FLAGS"] = f"{flags} {flag}".strip()
     return flag

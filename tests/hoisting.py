@@ -5,7 +5,7 @@ import pytest
 
 from mpnc_jax import xla_cpu
 
-FLAG = f"--xla_backend_extra_options={xla_cpu.HOIST_OPTION}={xla_cpu.HOIST_BYTES}"
+FLAG = xla_cpu.hoist_flag()
 
 
 def env_without_hoisting() -> dict:
@@ -13,8 +13,10 @@ def env_without_hoisting() -> dict:
     return dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "").replace(FLAG, "").strip())
 
 
-#: Skips a test that needs the hoisting flag to be this suite's: an ``XLA_FLAGS`` of the user's
-#: own that names ``xla_backend_extra_options`` is left alone by the CLI (and by conftest).
+#: Whether the ``XLA_FLAGS`` the suite was started with names the backend options itself: the
+#: user's own setting, which the CLI (and conftest) leave alone.
+USERS_OWN = xla_cpu.users_own_setting(env_without_hoisting()["XLA_FLAGS"])
+
+#: Skips a test that needs the hoisting flag to be this suite's.
 users_backend_options = pytest.mark.skipif(
-    "xla_backend_extra_options" in env_without_hoisting()["XLA_FLAGS"],
-    reason="XLA_FLAGS names xla_backend_extra_options: the user's own setting, left alone")
+    USERS_OWN, reason="XLA_FLAGS names xla_backend_extra_options: the user's own setting, left alone")

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from hoisting import env_without_hoisting
+from hoisting import USERS_OWN, env_without_hoisting
 
 from mpnc_jax import cli, xla_cpu
 
@@ -72,8 +72,7 @@ def test_a_cli_process_writes_and_reuses_the_persistent_cache(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
     assert f"compilation cache: {cache}" in first.stderr
-    needs = (xla_cpu._jaxlib_version() < xla_cpu._HOISTS_BY_DEFAULT
-             and "xla_backend_extra_options" not in env["XLA_FLAGS"])   # a user's own: left alone
+    needs = xla_cpu._jaxlib_version() < xla_cpu._HOISTS_BY_DEFAULT and not USERS_OWN   # user's own: left
     assert ("XLA:CPU: small loops compiled whole" in first.stderr) == needs, first.stderr[-2000:]
     entries = set(os.listdir(cache / "jax"))
     assert entries                                   # the compiled programs were written

@@ -20,7 +20,7 @@ def test_appends_the_flag_to_existing_flags_on_an_old_jaxlib(old_jaxlib):
     assert xla_cpu.hoist_small_loops(environ=env) == FLAG
     assert env["XLA_FLAGS"] == "--xla_backend_optimization_level=0 " + FLAG
     empty = {}
-    assert xla_cpu.hoist_small_loops(4096, environ=empty) == f"--xla_backend_extra_options={xla_cpu.HOIST_OPTION}=4096"
+    assert xla_cpu.hoist_small_loops(4096, environ=empty) == xla_cpu.hoist_flag(4096)
     assert empty["XLA_FLAGS"] == f"--xla_backend_extra_options={xla_cpu.HOIST_OPTION}=4096"
 
 
