@@ -235,8 +235,47 @@ def setup_jax(a, status: Status) -> None:
     status(f"compilation cache: {cache} (--no-cache or MPNC_CACHE_DIR=off to disable)")
 
 
-def _scenario(a, status: Status):
+def _scenario(a, status: Status, compile_ahead=(), mpnc_opts=None):
+    """The system's scenario. ``compile_ahead``: controller names whose flight programs are
+    compiled meanwhile, on the system's placeholder scenario (:func:`_compile_ahead`)."""
+    if compile_ahead:
+        _compile_ahead(a, compile_ahead, mpnc_opts or {}, status)
     return a.system_obj.build(a.speed, status=status, cache_dir=getattr(a, "plant_cache", None))
+
+
+def _compile_ahead(a, names, mpnc_opts, status: Status) -> None:
+    """Start compiling the programs of the costliest flight of ``names`` (the first whose
+    controller plans, e.g. MPNC's training; else the first) in a thread of its own, on the
+    system's placeholder scenario (:attr:`mpnc_jax.registry.System.placeholder`: the real
+    one's structure and shapes, meaningless values), while the real set-up (the helicopter's
+    trim) runs here. :func:`mpnc_jax.compile.aot` keys executables on structure and shapes,
+    so the real flight's compile then finds them done or waits for them. The other flights
+    compile after the set-up as before, and fly (and are plotted) while the costly one
+    still compiles. Nothing without a placeholder; an error there is dropped (the real
+    compile reports its own). Not a daemon thread (see
+    :func:`mpnc_jax.systems.helicopter.plant.hover_plant`)."""
+    import threading
+
+    from mpnc_jax.compile import compiling_phrase
+    from mpnc_jax.scenario import PLANNING
+
+    system = a.system_obj
+    if system.placeholder is None:
+        return
+    name = next((n for n in names if n in PLANNING), names[0])
+
+    def job():
+        try:
+            ph = system.build_placeholder(a.speed)
+            spec, key, jit_whole = _prepare(name, ph, mpnc_opts)
+            from mpnc_jax.flight import compile_flight
+
+            compile_flight(spec, ph.s0, key, jit_whole=jit_whole)
+        except Exception:  # noqa: BLE001 - the real set-up and compile report any real error
+            pass
+
+    status(f"{name}: {compiling_phrase()} its flight programs meanwhile, on placeholder values")
+    threading.Thread(target=job, name="mpnc compile ahead", daemon=False).start()
 
 
 def _mpnc_options(a) -> dict:
@@ -488,8 +527,9 @@ def _write_timeline(out, status: Status, argv) -> None:
 def cmd_fly(a, status: Status) -> int:
     out = prepare_out(a.out)
     setup_jax(a, status)
-    sc = _scenario(a, status)
-    _, m = _fly_one(a.controller, sc, out, _mpnc_options(a), status)
+    opts = _mpnc_options(a)
+    sc = _scenario(a, status, compile_ahead=(a.controller,), mpnc_opts=opts)
+    _, m = _fly_one(a.controller, sc, out, opts, status)
     print(_summary_table([m]))
     crashes = _crash_lines([m])
     for line in crashes:
@@ -510,8 +550,8 @@ def cmd_compare(a, status: Status) -> int:
 
     from mpnc_jax.compile import compiling_phrase
 
-    sc = _scenario(a, status)
     opts = _mpnc_options(a)
+    sc = _scenario(a, status, compile_ahead=tuple(a.controllers), mpnc_opts=opts)
     prepared = {n: _prepare(n, sc, opts) for n in a.controllers}
     status(f"{compiling_phrase()} the programs of {', '.join(a.controllers)} concurrently")
     compiling, all_lowered = _compile_all(prepared, sc.s0)

@@ -136,7 +136,9 @@ def jit(fun=None, *, compiler_options: Mapping[str, Any] | None = None, **kwargs
 
 
 def _aval_key(leaf) -> tuple:
-    if isinstance(leaf, (jax.Array, np.ndarray, np.generic)):
+    # an abstract argument (jax.ShapeDtypeStruct, e.g. from jax.eval_shape) keys as the arrays
+    # it stands for: the executable compiled for it is the one they run
+    if isinstance(leaf, (jax.Array, np.ndarray, np.generic, jax.ShapeDtypeStruct)):
         return (tuple(leaf.shape), str(leaf.dtype), bool(getattr(leaf, "weak_type", False)))
     return (type(leaf).__name__, str(jnp.result_type(leaf)))   # Python scalars: weakly typed
 

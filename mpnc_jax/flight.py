@@ -209,29 +209,48 @@ advance_jit = jit(advance_chunk)
 fly_scan_jit = jit(fly_scan)
 
 
-def _compile_chunk_programs(spec: FlightSpec, fs: FlightState, on_lowered=None) -> tuple[Any, Any, float]:
-    """Compile the plan and advance programs ahead of time, concurrently; nothing runs.
+def _compile_chunked(spec: FlightSpec, s0, key, on_lowered=None) -> tuple[Any, Any, Any, float]:
+    """Compile the init, plan and advance programs ahead of time; nothing runs.
 
-    Each program is traced under the GIL, but XLA compiles without it, so the two
-    compiles overlap on a multi-core CPU. A plan keeps the flight state's shapes, so
-    both programs are lowered on the initial state. Returns (plan, advance, compile
-    wall seconds; 0 when both executables were already compiled in this process).
+    Plan and advance are lowered on the *abstract* initial flight state
+    (``jax.eval_shape`` of :func:`init_flight`; a plan keeps the state's shapes), so
+    no program waits for another to run. Tracing holds the GIL and XLA's compiles do
+    not: the programs are traced one after the other, the costliest first (plan:
+    MPNC's training), each next one once the one before is lowered, while the XLA
+    compiles overlap. ``on_lowered`` (optional, no arguments) is called once all three
+    are lowered (at the latest when this returns or raises). Returns (init, plan,
+    advance, compile wall seconds; 0 when all three were already compiled in this process).
     """
-    j0 = jnp.int32(0)
     t0 = time.perf_counter()
-    pending, lock = [2], threading.Lock()
+    told = threading.Event()
 
-    def lowered():   # both programs lowered: tell the caller once
-        with lock:
-            pending[0] -= 1
-            last = pending[0] == 0
-        if last and on_lowered is not None:
-            on_lowered()
+    def tell():   # once
+        if not told.is_set():
+            told.set()
+            if on_lowered is not None:
+                on_lowered()
 
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [pool.submit(aot, f, spec, fs, j0, on_lowered=lowered) for f in (plan_jit, advance_jit)]
-        (plan_c, s_plan), (adv_c, s_adv) = (fut.result() for fut in futures)  # re-raises a compile error
-    return plan_c, adv_c, (time.perf_counter() - t0) if (s_plan or s_adv) else 0.0
+    try:
+        fs = jax.eval_shape(init_flight, spec, s0, key)
+        j0 = jnp.int32(0)
+        jobs = [(plan_jit, (spec, fs, j0)), (advance_jit, (spec, fs, j0)), (init_jit, (spec, s0, key))]
+        gates = [threading.Event() for _ in jobs[:-1]] + [told]
+
+        def job(i):
+            if i:
+                gates[i - 1].wait()
+            done = tell if i == len(jobs) - 1 else gates[i].set
+            try:
+                return aot(jobs[i][0], *jobs[i][1], on_lowered=done)
+            finally:
+                done()   # also when it failed: the next one must not wait forever
+
+        with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+            futures = [pool.submit(job, i) for i in range(len(jobs))]
+            (plan_c, s_plan), (adv_c, s_adv), (init_c, s_init) = (f.result() for f in futures)  # re-raises
+    finally:
+        tell()
+    return init_c, plan_c, adv_c, (time.perf_counter() - t0) if (s_plan or s_adv or s_init) else 0.0
 
 
 def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool, on_lowered=None) -> float:
@@ -244,6 +263,8 @@ def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool, on_lowere
     XLA's compiles, which do not hold the GIL, remain): a driver compiling several
     flights can start tracing the next one then instead of interleaving the tracings.
     A failure before that point also calls it (the caller must never wait forever).
+    Only shapes, dtypes and structure matter (:func:`mpnc_jax.compile.aot`): ``spec``
+    and ``s0`` may hold placeholder values, e.g. while the real ones are computed.
     """
     done = [False]
 
@@ -255,16 +276,11 @@ def compile_flight(spec: FlightSpec, s0, key=None, *, jit_whole: bool, on_lowere
     try:
         s0 = check_initial_state(spec, s0)
         key = jax.random.PRNGKey(0) if key is None else key
-        t0 = time.perf_counter()
         if jit_whole:
-            _, seconds = aot(fly_scan_jit, spec, s0, key, on_lowered=lowered)
-            return seconds
-        init_c, comp_init = aot(init_jit, spec, s0, key)
-        fs = init_c(spec, s0, key)
-        _, _, comp_chunks = _compile_chunk_programs(spec, fs, on_lowered=lowered)
+            return aot(fly_scan_jit, spec, s0, key, on_lowered=lowered)[1]
+        return _compile_chunked(spec, s0, key, on_lowered=lowered)[3]
     finally:
         lowered()
-    return (time.perf_counter() - t0) if (comp_init or comp_chunks) else 0.0
 
 
 def check_initial_state(spec: FlightSpec, s0) -> jax.Array:
@@ -310,10 +326,8 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
 
     if not is_compiled(init_jit, spec, s0, key):
         say(f"{how} the controller update and flight-step programs")
-    init_c, comp_init = aot(init_jit, spec, s0, key)
+    init_c, plan_c, adv_c, comp_s = _compile_chunked(spec, s0, key)
     fs = jax.block_until_ready(init_c(spec, s0, key))
-    plan_c, adv_c, comp_chunks = _compile_chunk_programs(spec, fs)
-    comp_s = comp_init + comp_chunks
     t1 = time.perf_counter()
     bar = Progress(spec.n_chunks, desc=progress if isinstance(progress, str) else "flight", enabled=bool(progress))
     pinfos, recs, lat = [], [], []

@@ -75,6 +75,13 @@ class System:
     ``trim_format(report) -> str`` (the human-readable report; JSON otherwise).
     perturbation: optional ``perturbation(scenario, wind, uncertainty) -> Perturbation``
     for Monte Carlo (``mpnc_jax.montecarlo``); wind_levels: the names ``wind`` accepts.
+    placeholder: optional ``placeholder(speed=...) -> Scenario`` (``speed`` as for
+    ``scenario``): the scenario's structure, static fields, shapes and dtypes with
+    meaningless values, built without the expensive set-up (the helicopter's: its trim).
+    The CLI compiles the flight programs on it while the real set-up runs
+    (:func:`mpnc_jax.compile.aot` keys executables on structure and shapes, not values);
+    a placeholder whose structure differs costs that work twice, which
+    ``tests/test_registry.py`` checks for every built-in system that has one.
     """
 
     name: str
@@ -87,6 +94,7 @@ class System:
     trim_format: Callable | None = None
     perturbation: Callable | None = None
     wind_levels: tuple = ("none",)
+    placeholder: Callable | None = None
 
     def build(self, speed=None, status=None, cache_dir=None):
         """The system's scenario (at ``speed`` when it has one; its default when None).
@@ -100,11 +108,23 @@ class System:
         kw = {"status": status}
         if cache_dir is not None and "cache_dir" in inspect.signature(self.scenario).parameters:
             kw["cache_dir"] = cache_dir
+        speed = self._speed(speed)
+        return self.scenario(**kw) if speed is None else self.scenario(speed=speed, **kw)
+
+    def build_placeholder(self, speed=None):
+        """The :attr:`placeholder` scenario at ``speed`` (as :meth:`build`), or None without one."""
+        if self.placeholder is None:
+            return None
+        speed = self._speed(speed)
+        return self.placeholder() if speed is None else self.placeholder(speed=speed)
+
+    def _speed(self, speed) -> float | None:
+        """``speed`` checked against :attr:`speed` (its default when None); None without one."""
         if self.speed is None:
             if speed is not None:
                 raise ValueError(f"system {self.name!r} has no speed parameter")
-            return self.scenario(**kw)
-        return self.scenario(speed=self.speed.check(self.speed.default if speed is None else speed), **kw)
+            return None
+        return self.speed.check(self.speed.default if speed is None else speed)
 
 
 _REGISTERED: dict[str, System] = {}

@@ -41,11 +41,14 @@ from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.mpnc.policy import concat_features
 from mpnc_jax.systems.envelope import CrashMonitor
 
-__all__ = ["CONTROLLERS", "DBD_GAIN", "Scenario", "build_scenario", "default_optimizer", "flight_spec",
+__all__ = ["CONTROLLERS", "DBD_GAIN", "PLANNING", "Scenario", "build_scenario", "default_optimizer", "flight_spec",
            "make_controller", "mpnc_controller"]
 
 #: Controller names every scenario offers (``lq-heading`` needs a task with a heading).
 CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc")
+#: The names of :data:`CONTROLLERS` whose controllers plan (``plans = True``: MPNC trains at
+#: every update), i.e. whose flights are the costly programs to compile.
+PLANNING = ("mpnc",)
 
 #: Calibration of the default delta-bar-delta rate (module docstring).
 DBD_GAIN = 1.6125e-3
@@ -92,7 +95,7 @@ class Scenario(NamedTuple):
 
 def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int, s0=None, truth=None,
                    monitor=None, features: Callable = concat_features, z_scale=1.0, optimizer=None,
-                   mpnc_defaults: dict | None = None, status=None, cache_dir=None) -> Scenario:
+                   mpnc_defaults: dict | None = None, status=None, cache_dir=None, lq_gain=None) -> Scenario:
     """A :class:`Scenario` with its LQ gain designed; checks shapes (``ValueError``).
 
     ``s0``: initial truth state (default: ``truth`` is ``model`` and ``s0`` its
@@ -104,7 +107,8 @@ def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int
     weights and the source of mpnc_jax and of the model's and truth's modules); a later
     build with the same key loads the gain, bit for bit, instead of designing it again.
     Raises ``ValueError`` when the LQ design pair at the initial state is not
-    stabilizable for the weights.
+    stabilizable for the weights. ``lq_gain``: an ``(n_u, n_x)`` gain to use instead of
+    designing one (e.g. zeros in a placeholder scenario, :attr:`mpnc_jax.registry.System.placeholder`).
     """
     truth = model if truth is None else truth
     monitor = CrashMonitor() if monitor is None else monitor
@@ -119,7 +123,12 @@ def build_scenario(name: str, model, task, weights: CostWeights, *, n_steps: int
     # the shape contract of the pieces, checked once here (FlightSpec does it again per flight)
     FlightSpec(truth=truth, model=model, controller=LQController(K=jnp.zeros((model.n_u, model.n_x))),
                task=task, weights=weights, monitor=monitor, n_steps=int(n_steps))
-    K = _lq_gain_cached(model, truth, s0, weights, cache_dir, status)
+    if lq_gain is None:
+        K = _lq_gain_cached(model, truth, s0, weights, cache_dir, status)
+    else:
+        K = jnp.asarray(lq_gain)
+        if K.shape != (model.n_u, model.n_x):
+            raise ValueError(f"build_scenario: lq_gain must have shape ({model.n_u}, {model.n_x}), got {K.shape}")
     return Scenario(name, model, truth, task, weights, monitor, s0, int(n_steps), K, features,
                     jnp.asarray(z_scale), optimizer, dict(mpnc_defaults or {}))
 

@@ -36,7 +36,14 @@ def test_trim_json_has_the_documented_keys(capsys):
 
 
 def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
+    from mpnc_jax import compile as mcompile
+    from mpnc_jax import flight
+
+    def whole_flight_programs():
+        return sum(1 for k in list(mcompile._AOT_CACHE) if k[0] == id(flight.fly_scan_jit))
+
     out = tmp_path / "run"
+    before = whole_flight_programs()
     # in-process: no persistent cache (it would stay configured for the rest of the test process;
     # the cache itself is tested in a CLI subprocess below)
     assert cli.main(["fly", "--controller", "sdre", "--out", str(out), "--no-cache"]) == 0
@@ -44,8 +51,11 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
     assert "sdre" in cap.out and "cost" in cap.out
     # status lines say what the set-up is doing (the hover trim may already be cached in this
     # test process, so its lines are not required here)
-    for phrase in ("compilation cache: off", "designing the LQ gain", "compiling"):
+    for phrase in ("compilation cache: off", "designing the LQ gain", "compiling",
+                   "sdre: compiling its flight programs meanwhile, on placeholder values"):
         assert phrase in cap.err, phrase
+    # compiled ahead on the placeholder scenario and flown on the real one: one program, not two
+    assert whole_flight_programs() == before + 1
     res = json.loads((out / "result.json").read_text())
     for k in ("system", "controller", "speed", "cost", "crashed", "crash_time_s", "rms_position_error",
               "max_position_error", "position_units", "control_effort", "wall_seconds"):
@@ -245,6 +255,21 @@ def test_sweep_defaults_follow_the_system(capsys, no_work):
     assert "unknown name(s) mpnc" in capsys.readouterr().err
     with pytest.raises(WorkStarted):    # the quadrotor's own feedback laws are the default list
         cli.main(["sweep", "--system", "quadrotor", "--speeds", "1,2"])
+
+
+def test_a_placeholder_that_fails_costs_nothing_but_the_work_ahead(tmp_path, capsys):
+    from mpnc_jax import registry
+
+    def broken():
+        raise RuntimeError("no placeholder today")
+    cartpole = registry.get("cartpole")
+    registry.register(registry.System(name="placeholder-broken-test", description="its placeholder fails",
+                                      scenario=cartpole.scenario, placeholder=broken))
+    out = tmp_path / "run"
+    assert cli.main(["fly", "--system", "placeholder-broken-test", "--controller", "lq", "--out", str(out),
+                     "--no-cache", "--quiet"]) == cli.EXIT_OK
+    assert "no placeholder today" not in capsys.readouterr().err
+    assert json.loads((out / "result.json").read_text())["controller"] == "lq"
 
 
 def test_a_failure_while_running_is_one_line_and_exit_1(capsys):

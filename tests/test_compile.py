@@ -155,6 +155,40 @@ def test_fly_runs_each_program_once_and_times_the_compile_apart(jit_whole):
     np.testing.assert_array_equal(np.asarray(res.records.s), np.asarray(res2.records.s))
 
 
+def test_compile_flight_tells_when_lowered_before_the_plan_program_is_compiled(monkeypatch):
+    """Chunked flights: the signal comes once init, plan and advance are lowered, while XLA may
+    still compile the plan. Here the plan's compile waits (up to 60 s) for the signal: a
+    signal sent only after the compiles would time that wait out."""
+    import threading
+
+    from mpnc_jax import flight
+
+    told = threading.Event()
+    waited = []
+    real_aot = flight.aot
+
+    def aot(jitted, *args, on_lowered=None):
+        if jitted is not flight.plan_jit:
+            return real_aot(jitted, *args, on_lowered=on_lowered)
+
+        def then_wait():
+            on_lowered()
+            waited.append(told.wait(60))   # lowered; compile only once the caller was told
+        return real_aot(jitted, *args, on_lowered=then_wait)
+
+    monkeypatch.setattr(flight, "aot", aot)
+    plant = DoubleIntegrator(a=jnp.asarray(0.0))
+    ctrl = CountingLQ(K=jnp.array([[1.0, 1.5]]), update_every=4, tag=20)
+    w = CostWeights.create(jnp.eye(2), jnp.eye(1), jnp.eye(1))
+    spec = FlightSpec(truth=plant, model=plant, controller=ctrl, task=SetpointTask(jnp.zeros(2)), weights=w,
+                      monitor=CrashMonitor(max_error=1e3), n_steps=10)
+    assert flight.compile_flight(spec, jnp.array([1.0, 0.0]), jit_whole=False, on_lowered=told.set) > 0.0
+    assert waited == [True]
+    # the programs compiled on the abstract initial state are the ones fly runs
+    res = fly(spec, jnp.array([1.0, 0.0]), jit_whole=False)
+    assert res.compile_seconds == 0.0
+
+
 @pytest.mark.parametrize("jit_whole", [True, False])
 def test_compile_flight_tells_when_lowered_once_before_compiling_and_also_on_failure(jit_whole):
     """The CLI traces its flights one after another on this signal: it must come once, after every

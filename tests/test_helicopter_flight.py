@@ -97,3 +97,35 @@ def test_hover_plant_cache_returns_the_same_plant_bit_for_bit(tmp_path):
     p = HelicopterParams()
     assert _plant_key(p, 100.0) != _plant_key(p, 200.0)
     assert _plant_key(p, 100.0) != _plant_key(p.replace(mass=1.01 * p.mass), 100.0)
+
+
+def _program_keys(spec, s0):
+    """The aot keys of every program a flight of ``spec`` runs (whole and chunked)."""
+    from mpnc_jax import compile as mcompile
+    from mpnc_jax import flight
+
+    key = jax.random.PRNGKey(0)
+    fs = jax.eval_shape(flight.init_flight, spec, s0, key)
+    j0 = jnp.int32(0)
+    return [mcompile._aot_key(None, args) for args in
+            ((spec, s0, key), (spec, fs, j0))]
+
+
+def test_placeholder_scenario_has_the_real_scenarios_programs_for_every_controller(sc):
+    """The CLI compiles the costliest flight on the placeholder while the trim runs; a
+    placeholder whose structure, static fields or shapes differed would compile it twice."""
+    from mpnc_jax import registry
+    from mpnc_jax.scenario import PLANNING
+    from mpnc_jax.systems.helicopter.scenario import placeholder_scenario
+
+    system = registry.get("helicopter")
+    ph = system.build_placeholder(20.0)
+    assert float(jnp.abs(ph.plant.c_trim).max()) == 0.0 and float(jnp.abs(ph.lq_gain).max()) == 0.0   # no trim ran
+    for name in system.controllers:
+        real, fake = make_controller(name, sc), make_controller(name, ph)
+        assert real.plans == (name in PLANNING)
+        assert _program_keys(flight_spec(ph, fake), ph.s0) == _program_keys(flight_spec(sc, real), sc.s0), name
+    # another speed is another path length: other shapes, as for the real scenario
+    other = placeholder_scenario(30.0)
+    assert _program_keys(flight_spec(other, make_controller("sdre", other)), other.s0) != \
+        _program_keys(flight_spec(sc, make_controller("sdre", sc)), sc.s0)

@@ -19,6 +19,12 @@ def _scenario(speed: float = 20.0, status=None, cache_dir=None):
     return helicopter_scenario(speed, status=status, cache_dir=cache_dir)
 
 
+def _placeholder(speed: float = 20.0):
+    from mpnc_jax.systems.helicopter.scenario import placeholder_scenario
+
+    return placeholder_scenario(speed)
+
+
 def _trim_report(speed: float, altitude: float, status=None) -> dict:
     from mpnc_jax.systems.helicopter.params import HelicopterParams
     from mpnc_jax.systems.helicopter.trim import trim_report
@@ -51,6 +57,7 @@ SYSTEM = System(
     name="helicopter",
     description="UH-60-class helicopter (26-state truth, 12-state SDC design model) on the paper's 3-D test path",
     scenario=_scenario,
+    placeholder=_placeholder,
     speed=SpeedRange(default=20.0, max=paper_max_speed(), units="ft/s",
                      why=f"the test path's speed profile (4 ft/s^2 ramps over {paper_path_length():.0f} ft) "
                          f"peaks at {paper_max_speed():.1f} ft/s"),

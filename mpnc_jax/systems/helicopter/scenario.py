@@ -78,12 +78,27 @@ def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plan
             _PLANT_CACHE[altitude_ft] = hover_plant(altitude_ft=altitude_ft, status=status, cache_dir=cache_dir,
                                                     while_trimming=ahead)
         plant = _PLANT_CACHE[altitude_ft]
+    return _on_plant(plant, speed, weights, status=status, cache_dir=cache_dir)
+
+
+def placeholder_scenario(speed: float = 20.0) -> Scenario:
+    """:func:`helicopter_scenario`'s structure, shapes and dtypes at ``speed`` with meaningless
+    values, in milliseconds: the zero-trim :func:`placeholder_plant` and a zero LQ gain (no
+    trim, no design). For compiling flight programs while the real set-up runs
+    (:attr:`mpnc_jax.registry.System.placeholder`); never fly it."""
+    check_speed(speed)
+    plant = placeholder_plant()
+    return _on_plant(plant, speed, default_weights(), lq_gain=jnp.zeros((plant.n_u, plant.n_x)))
+
+
+def _on_plant(plant: HelicopterPlant, speed: float, weights: CostWeights, *, status=None, cache_dir=None,
+              lq_gain=None) -> Scenario:
     path = paper_path(speed)
     task = PathTask(path=path, trim_attitude=plant.trim_attitude, dt=plant.dt)
     s0 = _start_state(plant, path)
     return build_scenario("helicopter", plant, task, weights, n_steps=n_samples(path, plant.dt), s0=s0,
                           monitor=HelicopterCrashMonitor(), features=helicopter_features, z_scale=Z_SCALE,
-                          optimizer=HELICOPTER_OPTIMIZER, status=status, cache_dir=cache_dir)
+                          optimizer=HELICOPTER_OPTIMIZER, status=status, cache_dir=cache_dir, lq_gain=lq_gain)
 
 
 #: Controller-vector indices (ARCHITECTURE.md order u, w, q, theta, v, p, phi, r, psi, x, y, z).
