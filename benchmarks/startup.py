@@ -11,7 +11,8 @@ in ``--out``):
 * ``trim_s``: Newton trim of the truth model; ``linearize_design_s``: the
   quasi-steady linearization and the hover LQ design;
 * ``flights_s``: compiling and flying every controller, writing each flight's JSON
-  and trajectory (the per-flight compile is in the result files);
+  and trajectory (the per-flight compile is in the result files), from the end of the
+  set-up (the costliest flight's compile may have started before, during the trim);
 * ``finish_s``: plots and the side-by-side files after the last flight.
 
 Goals (issue 11, this 2-core machine): main job cold <= 20 s, warm <= 8 s;
@@ -48,8 +49,8 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     return p
 
 
-def _first(timeline, word):
-    return next((p["t_s"] for p in timeline if word in p["phase"]), None)
+def _first(timeline, word, unless=None):
+    return next((p["t_s"] for p in timeline if word in p["phase"] and not (unless and unless in p["phase"])), None)
 
 
 def _last(timeline, word):
@@ -67,7 +68,9 @@ def phases(wall: float, timing: dict | None) -> dict:
         return {}
     tl, total = timing["phases"], timing["total_s"]
     t_trim, t_lin = _first(tl, "trimming"), _first(tl, "linearizing")
-    t_comp, t_flown = _first(tl, "compiling"), _last(tl, "flown in")
+    # the flights' compile after the set-up, not the costliest flight's compile that the CLI
+    # starts on placeholder values before it ("... meanwhile, on placeholder values")
+    t_comp, t_flown = _first(tl, "compiling", unless="meanwhile"), _last(tl, "flown in")
     return {"startup_s": round(wall - total, 3), "trim_s": _diff(t_trim, t_lin),
             "linearize_design_s": _diff(t_lin, t_comp), "flights_s": _diff(t_comp, t_flown),
             "finish_s": _diff(t_flown, total)}

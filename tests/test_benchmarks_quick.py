@@ -150,6 +150,11 @@ def test_startup_quick_times_a_cold_and_a_warm_cli_process():
         {"t_s": 0.1, "phase": "trimming"}, {"t_s": 2.0, "phase": "linearizing"},
         {"t_s": 3.0, "phase": "sdre: compiling"}, {"t_s": 6.5, "phase": "sdre: flown in 0.2 s"}]})
     assert ph == {"startup_s": 1.0, "trim_s": 1.9, "linearize_design_s": 1.0, "flights_s": 3.5, "finish_s": 2.5}
+    # the costliest flight's compile started ahead of the trim does not open the flights' phase
+    ahead = {"t_s": 0.05, "phase": "mpnc: compiling its flight programs meanwhile, on placeholder values"}
+    assert startup.phases(10.0, {"total_s": 9.0, "phases": [ahead] + [
+        {"t_s": 0.1, "phase": "trimming"}, {"t_s": 2.0, "phase": "linearizing"},
+        {"t_s": 3.0, "phase": "sdre: compiling"}, {"t_s": 6.5, "phase": "sdre: flown in 0.2 s"}]})["flights_s"] == 3.5
 
 
 # --------------------------------------------------------------------------- --system
