@@ -236,46 +236,59 @@ def setup_jax(a, status: Status) -> None:
 
 
 def _scenario(a, status: Status, compile_ahead=(), mpnc_opts=None):
-    """The system's scenario. ``compile_ahead``: controller names whose flight programs are
+    """The system's scenario. ``compile_ahead``: controller names whose costliest flight is
     compiled meanwhile, on the system's placeholder scenario (:func:`_compile_ahead`)."""
     if compile_ahead:
-        _compile_ahead(a, compile_ahead, mpnc_opts or {}, status)
+        a.ahead = _compile_ahead(a, compile_ahead, mpnc_opts or {}, status)
     return a.system_obj.build(a.speed, status=status, cache_dir=getattr(a, "plant_cache", None))
 
 
-def _compile_ahead(a, names, mpnc_opts, status: Status) -> None:
-    """Start compiling the programs of the costliest flight of ``names`` (the first whose
-    controller plans, e.g. MPNC's training; else the first) in a thread of its own, on the
+#: The latest :func:`_compile_ahead` thread of this process (tests read its outcome).
+_last_ahead = None
+
+
+def _compile_ahead(a, names, mpnc_opts, status: Status):
+    """Start compiling the programs of one flight of ``names`` in a thread of its own, on the
     system's placeholder scenario (:attr:`mpnc_jax.registry.System.placeholder`: the real
     one's structure and shapes, meaningless values), while the real set-up (the helicopter's
-    trim) runs here. :func:`mpnc_jax.compile.aot` keys executables on structure and shapes,
-    so the real flight's compile then finds them done or waits for them. The other flights
-    compile after the set-up as before, and fly (and are plotted) while the costly one
-    still compiles. Nothing without a placeholder; an error there is dropped (the real
-    compile reports its own). Not a daemon thread (see
-    :func:`mpnc_jax.systems.helicopter.plant.hover_plant`)."""
+    trim) runs here: the first flight whose controller plans (MPNC's training, the costly
+    program), else the first named. :func:`mpnc_jax.compile.aot` keys executables on
+    structure and shapes, so the real flight's compile then finds them done or waits for
+    them; the other flights compile after the set-up as before, and fly (and are plotted)
+    while that one still compiles. Returns the thread (None without a placeholder); its
+    ``flight`` is the name compiled, its ``error`` what failed (also logged at INFO on the
+    ``mpnc_jax`` logger), else None: the real set-up and compile report their own errors.
+    Not a daemon thread (see :func:`mpnc_jax.systems.helicopter.plant.hover_plant`); a
+    failing command does not wait for it (:func:`main`)."""
+    import logging
     import threading
 
     from mpnc_jax.compile import compiling_phrase
-    from mpnc_jax.scenario import PLANNING
 
+    global _last_ahead
     system = a.system_obj
     if system.placeholder is None:
-        return
-    name = next((n for n in names if n in PLANNING), names[0])
+        return None
 
     def job():
         try:
             ph = system.build_placeholder(a.speed)
-            spec, key, jit_whole = _prepare(name, ph, mpnc_opts)
+            prepared = {n: _prepare(n, ph, mpnc_opts) for n in names}
+            thread.flight = next((n for n in names if prepared[n][0].controller.plans), names[0])
+            spec, key, jit_whole = prepared[thread.flight]
+            status(f"{thread.flight}: {compiling_phrase()} its flight programs meanwhile, on placeholder values")
             from mpnc_jax.flight import compile_flight
 
             compile_flight(spec, ph.s0, key, jit_whole=jit_whole)
-        except Exception:  # noqa: BLE001 - the real set-up and compile report any real error
-            pass
+        except Exception as err:  # noqa: BLE001 - only a lost head start: the real compile reports real errors
+            thread.error = err
+            logging.getLogger("mpnc_jax").info("mpnc_jax: compiling ahead on the placeholder failed", exc_info=True)
 
-    status(f"{name}: {compiling_phrase()} its flight programs meanwhile, on placeholder values")
-    threading.Thread(target=job, name="mpnc compile ahead", daemon=False).start()
+    thread = threading.Thread(target=job, name="mpnc compile ahead", daemon=False)
+    thread.flight, thread.error = None, None
+    _last_ahead = thread
+    thread.start()
+    return thread
 
 
 def _mpnc_options(a) -> dict:
@@ -923,6 +936,10 @@ def _validate(a) -> None:
 
 
 def main(argv=None) -> int:
+    """The ``mpnc`` command: ``argv`` (default ``sys.argv[1:]``) -> exit status. Called
+    without ``argv`` (as a program), a failing command exits at once, without waiting for a
+    compile still running in a worker thread; with ``argv`` (in-process) it always returns."""
+    program = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     # "--speeds -5,10": argparse would read -5,10 as an option; bind it to --speeds so
     # that the range check can answer
@@ -952,6 +969,12 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     except (ValueError, RuntimeError) as err:   # e.g. a trim that does not converge, an LQ design that fails
         print(f"{sub}: error: {err}", file=sys.stderr)
+        ahead = getattr(a, "ahead", None)
+        if program and ahead is not None and ahead.is_alive():
+            # the flights' compile started ahead is of no use now: do not wait for it
+            sys.stderr.flush()
+            sys.stdout.flush()
+            os._exit(EXIT_FAILED)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print(f"{sub}: interrupted (results written so far are kept)", file=sys.stderr)

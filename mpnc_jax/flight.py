@@ -234,14 +234,20 @@ def _compile_chunked(spec: FlightSpec, s0, key, on_lowered=None) -> tuple[Any, A
         fs = jax.eval_shape(init_flight, spec, s0, key)
         j0 = jnp.int32(0)
         jobs = [(plan_jit, (spec, fs, j0)), (advance_jit, (spec, fs, j0)), (init_jit, (spec, s0, key))]
-        gates = [threading.Event() for _ in jobs[:-1]] + [told]
+        gates = [threading.Event() for _ in jobs[:-1]] + [told]   # job i opens gate i once lowered
+        failed = threading.Event()
 
         def job(i):
             if i:
                 gates[i - 1].wait()
             done = tell if i == len(jobs) - 1 else gates[i].set
             try:
+                if failed.is_set():
+                    return None, 0.0   # an earlier program failed: its error is raised below
                 return aot(jobs[i][0], *jobs[i][1], on_lowered=done)
+            except BaseException:
+                failed.set()
+                raise
             finally:
                 done()   # also when it failed: the next one must not wait forever
 

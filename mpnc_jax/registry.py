@@ -80,8 +80,8 @@ class System:
     meaningless values, built without the expensive set-up (the helicopter's: its trim).
     The CLI compiles the flight programs on it while the real set-up runs
     (:func:`mpnc_jax.compile.aot` keys executables on structure and shapes, not values);
-    a placeholder whose structure differs costs that work twice, which
-    ``tests/test_registry.py`` checks for every built-in system that has one.
+    a placeholder whose structure differs costs that work twice (the helicopter's is checked
+    in ``tests/test_helicopter_flight.py``: the same program keys for every controller).
     """
 
     name: str

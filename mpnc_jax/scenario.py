@@ -41,14 +41,11 @@ from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.mpnc.policy import concat_features
 from mpnc_jax.systems.envelope import CrashMonitor
 
-__all__ = ["CONTROLLERS", "DBD_GAIN", "PLANNING", "Scenario", "build_scenario", "default_optimizer", "flight_spec",
+__all__ = ["CONTROLLERS", "DBD_GAIN", "Scenario", "build_scenario", "default_optimizer", "flight_spec",
            "make_controller", "mpnc_controller"]
 
 #: Controller names every scenario offers (``lq-heading`` needs a task with a heading).
 CONTROLLERS = ("lq", "lq-heading", "sdre", "mpnc")
-#: The names of :data:`CONTROLLERS` whose controllers plan (``plans = True``: MPNC trains at
-#: every update), i.e. whose flights are the costly programs to compile.
-PLANNING = ("mpnc",)
 
 #: Calibration of the default delta-bar-delta rate (module docstring).
 DBD_GAIN = 1.6125e-3

@@ -55,6 +55,8 @@ def test_fly_sdre_writes_result_trajectory_and_plots(tmp_path, capsys):
                    "sdre: compiling its flight programs meanwhile, on placeholder values"):
         assert phrase in cap.err, phrase
     # compiled ahead on the placeholder scenario and flown on the real one: one program, not two
+    cli._last_ahead.join(60)
+    assert cli._last_ahead.flight == "sdre" and cli._last_ahead.error is None
     assert whole_flight_programs() == before + 1
     res = json.loads((out / "result.json").read_text())
     for k in ("system", "controller", "speed", "cost", "crashed", "crash_time_s", "rms_position_error",
@@ -270,6 +272,32 @@ def test_a_placeholder_that_fails_costs_nothing_but_the_work_ahead(tmp_path, cap
                      "--no-cache", "--quiet"]) == cli.EXIT_OK
     assert "no placeholder today" not in capsys.readouterr().err
     assert json.loads((out / "result.json").read_text())["controller"] == "lq"
+    cli._last_ahead.join(60)
+    assert str(cli._last_ahead.error) == "no placeholder today"   # kept (and logged), not raised
+
+
+FAILING_SETUP = """
+import dataclasses
+from mpnc_jax import registry
+
+def failing(speed=20.0, status=None):
+    raise ValueError("set-up failed on purpose")
+
+SYSTEM = dataclasses.replace(registry.get("helicopter"), name="failing-setup-test", scenario=failing)
+"""
+
+
+def test_a_failing_setup_exits_without_waiting_for_the_compile_ahead(tmp_path):
+    """The helicopter's placeholder flight is compiling in a thread when the set-up fails: the
+    program exits with the error at once (JAX logs no finished compile of the flight)."""
+    (tmp_path / "failing_setup_sys.py").write_text(FAILING_SETUP)
+    env = {**os.environ, "JAX_LOG_COMPILES": "1",
+           "PYTHONPATH": os.pathsep.join([str(tmp_path)] + [x for x in [os.environ.get("PYTHONPATH")] if x])}
+    p = subprocess.run([sys.executable, "-m", "mpnc_jax.cli", "fly", "--system", "failing_setup_sys:SYSTEM",
+                        "--controller", "sdre", "--no-cache"], capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == cli.EXIT_FAILED, p.stderr[-2000:]
+    assert "mpnc fly: error: set-up failed on purpose" in p.stderr
+    assert "compilation of jit(fly_scan)" not in p.stderr, p.stderr[-2000:]
 
 
 def test_a_failure_while_running_is_one_line_and_exit_1(capsys):

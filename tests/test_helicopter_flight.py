@@ -115,7 +115,6 @@ def test_placeholder_scenario_has_the_real_scenarios_programs_for_every_controll
     """The CLI compiles the costliest flight on the placeholder while the trim runs; a
     placeholder whose structure, static fields or shapes differed would compile it twice."""
     from mpnc_jax import registry
-    from mpnc_jax.scenario import PLANNING
     from mpnc_jax.systems.helicopter.scenario import placeholder_scenario
 
     system = registry.get("helicopter")
@@ -123,7 +122,7 @@ def test_placeholder_scenario_has_the_real_scenarios_programs_for_every_controll
     assert float(jnp.abs(ph.plant.c_trim).max()) == 0.0 and float(jnp.abs(ph.lq_gain).max()) == 0.0   # no trim ran
     for name in system.controllers:
         real, fake = make_controller(name, sc), make_controller(name, ph)
-        assert real.plans == (name in PLANNING)
+        assert real.plans == fake.plans
         assert _program_keys(flight_spec(ph, fake), ph.s0) == _program_keys(flight_spec(sc, real), sc.s0), name
     # another speed is another path length: other shapes, as for the real scenario
     other = placeholder_scenario(30.0)

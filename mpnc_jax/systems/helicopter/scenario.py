@@ -83,8 +83,9 @@ def helicopter_scenario(speed: float = 20.0, *, altitude_ft: float = 100.0, plan
 
 def placeholder_scenario(speed: float = 20.0) -> Scenario:
     """:func:`helicopter_scenario`'s structure, shapes and dtypes at ``speed`` with meaningless
-    values, in milliseconds: the zero-trim :func:`placeholder_plant` and a zero LQ gain (no
-    trim, no design). For compiling flight programs while the real set-up runs
+    values: the zero-trim :func:`placeholder_plant` and a zero LQ gain, without the trim or
+    the design (a first call compiles the start-state program, which the real build then
+    reuses). For compiling flight programs while the real set-up runs
     (:attr:`mpnc_jax.registry.System.placeholder`); never fly it."""
     check_speed(speed)
     plant = placeholder_plant()
