@@ -351,10 +351,13 @@ def fly(spec: FlightSpec, s0, key=None, *, progress: bool | str = False, jit_who
     bar.close()
     lat = np.asarray(lat)
     # stacked and flattened on the host (a jnp.stack per leaf compiled ~36 programs), then
-    # put back as JAX arrays: the same values and types as fly_scan's
+    # put back as JAX arrays: the same values and types as fly_scan's. jax.device_put, not
+    # jnp.asarray: on jax 0.10.2 jnp.asarray of a NumPy array compiles a small program per
+    # shape and dtype ("jit(stage)", ~10 ms each, 0.8 s for a flight's records in a busy cold
+    # start), device_put compiles nothing
     stack = lambda xs: jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *xs)  # noqa: E731
-    records = jax.tree.map(jnp.asarray, _flatten_chunks(stack(recs), spec.n_steps))
-    return FlightResult(records, jax.tree.map(jnp.asarray, stack(pinfos)), fs, lat, t2 - t1, comp_s)
+    records = jax.device_put(_flatten_chunks(stack(recs), spec.n_steps))
+    return FlightResult(records, jax.device_put(stack(pinfos)), fs, lat, t2 - t1, comp_s)
 
 
 def crash_reason(code: int, reasons=None) -> str | None:

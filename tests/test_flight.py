@@ -88,6 +88,9 @@ def test_chunked_driver_equals_scan_driver():
     np.testing.assert_array_equal(np.asarray(a.records.s), np.asarray(recs.s))
     np.testing.assert_array_equal(np.asarray(a.final.s), np.asarray(final.s))
     assert a.update_seconds.shape == (spec.n_chunks,)
+    # the records come back as JAX arrays of the scan driver's types (put back from the host)
+    for x, y in zip(jax.tree.leaves(a.records), jax.tree.leaves(recs)):
+        assert isinstance(x, jax.Array) and (x.shape, x.dtype, x.weak_type) == (y.shape, y.dtype, y.weak_type)
 
 
 def test_crash_freezes_state_masks_cost_and_reports_time():
