@@ -56,13 +56,21 @@ MARGINAL_CARE = {
         "towards +-1i); scipy's closed loop has relative margin 3.8e-8, i.e. O(sqrt(eps)) round-off",
 }
 MARGINAL_BOUND = 1e-6
-# Cases scipy fails too ('Bad Residual Accuracy' in its list): refused by the certificate.
+# Cases scipy fails too ('Bad Residual Accuracy' in its list): refused by the certificate,
+# or, for the cases in ACCEPTED_ON_SOME_CPUS, accepted where the round-off of the CPU's
+# kernels lets the doubling reach the stabilizing solution; an accepted answer must then pass
+# the checks of the accepted cases below (a backward-stable residual, a stable closed loop).
 REFUSED_LIKE_SCIPY = {
     11: "CAREX #12 (cond ~1e12 weights on a 1e6-scaled A): SDA-C ends on a non-stabilizing "
         "iterate with residual 1.6e-4; scipy's residual fails its test too",
     16: "CAREX #17 (21-chain, single input, solution entries over ~20 decades): residual 7.7e-6 > "
         "sqrt(eps); scipy fails its residual test too",
 }
+# CAREX #12: refused on the AMD EPYC VMs (XLA's default and level-0 code alike) and on an
+# Intel Xeon at XLA's default level; on that Xeon at backend optimization level 0 (the
+# suite's, conftest.py) the SDA-C converges in 9 iterations to a relative residual of
+# 1.4e-16 with closed-loop eigenvalues -3e6, -2e6, -1e6 (scipy's answer: residual 3.6e-4).
+ACCEPTED_ON_SOME_CPUS = {11}
 
 
 def _real(*xs):
@@ -86,8 +94,10 @@ def test_carex(j):
         return
     if j in REFUSED_LIKE_SCIPY:
         assert knownfailure is not None and dec is None, REFUSED_LIKE_SCIPY[j]
-        assert not bool(sol.ok) and np.all(np.isnan(sol.P)), REFUSED_LIKE_SCIPY[j]
-        return
+        if not (j in ACCEPTED_ON_SOME_CPUS and bool(sol.ok)):
+            assert not bool(sol.ok) and np.all(np.isnan(sol.P)), REFUSED_LIKE_SCIPY[j]
+            return
+        # accepted: judged below as scipy's failures are ('dec is None': residual <= 1e-10)
     assert bool(sol.ok), (j, float(sol.residual), float(sol.spectral_radius))
     x = np.asarray(sol.P)
     res = x @ a + a.T @ x + q
