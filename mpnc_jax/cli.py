@@ -971,16 +971,19 @@ def main(argv=None) -> int:
         print(f"{sub}: error: {err}", file=sys.stderr)
         ahead = getattr(a, "ahead", None)
         if program and ahead is not None and ahead.is_alive():
-            # the flights' compile started ahead is of no use now: do not wait for it
-            sys.stderr.flush()
-            sys.stdout.flush()
-            os._exit(EXIT_FAILED)
+            _exit_now(EXIT_FAILED)   # the flights' compile started ahead is of no use now
         return EXIT_FAILED
     except KeyboardInterrupt:
         print(f"{sub}: interrupted (results written so far are kept)", file=sys.stderr)
-        sys.stderr.flush()
-        sys.stdout.flush()
-        os._exit(130)   # do not wait for compiles still running in worker threads
+        _exit_now(130)
+
+
+def _exit_now(code: int) -> None:
+    """Flush both streams and end the process with ``code`` at once, without waiting for
+    compiles still running in worker threads (``os._exit``: no interpreter shutdown)."""
+    sys.stderr.flush()
+    sys.stdout.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
