@@ -663,16 +663,37 @@ def test_spectral_radius_estimate():
     assert float(spectral_radius(np.zeros((3, 3)))) == 0.0
 
 
-def test_looped_spectral_radius_is_the_unrolled_estimate():
-    """The certificate's fallback (a ``fori_loop``) computes what :func:`spectral_radius` does."""
-    from mpnc_jax.linalg.riccati import _spectral_radius_looped
+def test_gelfand_bound_decides_as_the_estimate_and_stops_early():
+    """The certificate's fallback (:func:`riccati._radius_below`) decides ``rho < threshold`` as
+    the full estimate :func:`spectral_radius` does, away from a 1e-9 band around the threshold
+    (round-off), proves nothing for radii above it, and stops after few squarings where rho is
+    well below: a normal matrix of radius 0.5 in <= 3, a non-normal Jordan block of radius 0.9
+    (transient growth) later, but before the cap."""
+    from mpnc_jax.linalg.riccati import _radius_below
 
     rng = np.random.default_rng(8)
     Ms = rng.normal(size=(40, 7, 7)) * rng.uniform(0.1, 2.0, size=(40, 1, 1))
+    ref = np.max(np.abs(np.linalg.eigvals(Ms)), axis=-1)
+    below = jax.jit(jax.vmap(lambda M, t, sq: _radius_below(M, t, sq)[0], in_axes=(0, 0, None)), static_argnums=2)
     for sq in (31, 40, 41):
-        a = np.asarray(jax.vmap(lambda M, sq=sq: spectral_radius(M, squarings=sq))(Ms))
-        b = np.asarray(jax.jit(jax.vmap(lambda M, sq=sq: _spectral_radius_looped(M, sq)))(Ms))
-        assert np.max(np.abs(a - b) / a) < 1e-13, sq
+        est = np.asarray(jax.vmap(lambda M, sq=sq: spectral_radius(M, squarings=sq))(Ms))
+        for f in (0.5, 0.999, 1.0 - 1e-6, 1.0 + 1e-6, 1.001, 2.0):
+            thr = ref * f
+            got = np.asarray(below(Ms, thr, sq))
+            far = np.abs(est - thr) > 1e-9 * thr
+            np.testing.assert_array_equal(got[far], (est < thr)[far], err_msg=f"squarings {sq}, threshold {f} rho")
+            if f < 1.0:
+                assert not got.any()                       # never "proven" for a radius above the threshold
+    D = np.diag(rng.uniform(-0.5, 0.5, 6)); D[0, 0] = 0.5                      # normal, rho 0.5
+    ok, k = _radius_below(D, 0.9, 40)
+    assert bool(ok) and int(k) <= 3
+    J = 0.9 * np.eye(6) + np.diag(np.ones(5), 1)                                # non-normal, rho 0.9
+    ok, k = _radius_below(J, 0.95, 40)
+    assert bool(ok) and 3 < int(k) < 40
+    ok, k = _radius_below(J, 0.89, 40)
+    assert not bool(ok) and int(k) == 40
+    assert bool(_radius_below(np.zeros((3, 3)), 1e-3, 40)[0])
+    assert not bool(_radius_below(np.full((3, 3), np.nan), 2.0, 40)[0])
 
 
 def _lyapunov_cases(n=6, count=60, seed=9):

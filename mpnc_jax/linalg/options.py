@@ -63,7 +63,8 @@ class RiccatiOptions(pytree.PyTreeNode):
       stability_margin: the closed loop must satisfy ``rho < 1 - margin`` (DARE:
         ``rho(A - BK)``; CARE: rho of a balanced Cayley image); None: sqrt(eps).
       rho_squarings: normalized squarings of the eig-free spectral-radius estimate (the
-        reported ``spectral_radius``; the DARE certificate's test where its Lyapunov proof fails).
+        reported ``spectral_radius``), and the most the certificate's Gelfand bound takes where
+        its Lyapunov proof fails (it stops at the first power that proves the margin).
       smith_maxiter: cap on squared-Smith steps of Stein/Lyapunov solves (2^50 terms).
       cpu_chunk: vmapped batches larger than this run as ``lax.map`` over vmapped
         chunks on the CPU backend (``batching.py``); None: never chunk.

@@ -72,8 +72,12 @@ this passes wherever that weight is definite enough against X (the SDRE designs
 and flights in this package: every sample). It costs two products and one
 Cholesky factorization (unbatched: LAPACK ``potrf``; batched: an unrolled
 elimination, no LAPACK call). Where it proves nothing (a semidefinite
-``Q + K'RK``, e.g. ``Q = 0``), the spectral-radius estimate decides, in a
-``lax.cond`` (a batch runs it for its items only if some item needs it).
+``Q + K'RK``, e.g. ``Q = 0``; in float32, where the margin sqrt(eps) = 3.5e-4 asks
+more than ``Q + K'RK`` gives against X: the helicopter's flights, every sample), Gelfand's
+bound ``rho(M) <= ||M^p||_F^(1/p)`` on the normalized squarings of the spectral-radius
+estimate decides, stopping at the first power that proves the margin (at most
+``options.rho_squarings``), in a ``lax.cond`` (a batch runs it for its items only if some
+item needs it).
 The CARE is judged the same way on the balanced Cayley image ``C`` of its closed loop
 (below): ``Ac'X + XAc = -(Q + K'RK)`` makes the solution a Lyapunov function of ``C``
 too, ``X - C'XC = 2g (Ac - gI)^-T (Q + K'RK) (Ac - gI)^-1``, so the same proof bounds
@@ -233,30 +237,39 @@ def spectral_radius(M: jax.Array, *, squarings: int = DEFAULT_OPTIONS.rho_squari
     return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
 
 
-def _spectral_radius_looped(M: jax.Array, squarings: int) -> jax.Array:
-    """:func:`spectral_radius` as a ``fori_loop`` (the same operations in the same order: one
-    loop body instead of ``squarings // 2`` unrolled copies). Small to compile and slower to
-    run in a scan: the certificate's fallback where the Lyapunov test proves nothing."""
+def _radius_below(M: jax.Array, threshold: float, squarings: int) -> tuple[jax.Array, jax.Array]:
+    """Whether ``rho(M) < threshold`` is proven by Gelfand's bound, and the squarings taken.
+
+    ``rho(M) <= ||M^p||_F^(1/p)`` for every power ``p``, and the bound does not increase from
+    ``p`` to ``2p`` (``||M^2p|| <= ||M^p||^2``). So the normalized squarings of
+    :func:`spectral_radius` (one per step here, normalized before each) may stop at the first
+    power whose bound is below ``threshold``: that is a proof; after ``squarings`` of them
+    without one, the answer is False (not proven). In exact arithmetic this decides as
+    ``spectral_radius(M, squarings=squarings) < threshold`` does, with fewer squarings the
+    farther ``rho`` lies below the threshold (a ``lax.while_loop``; vmapped, until the
+    slowest item of the batch is done). Returns ``(below, squarings done)``; not
+    differentiated (stop_gradient).
+    """
     M = lax.stop_gradient(jnp.asarray(M))
     tiny = jnp.finfo(M.dtype).tiny
+    log_thr = jnp.log(jnp.asarray(threshold, M.dtype))
 
-    def body(_, c):
-        M, logr, w = c
-        safe = jnp.maximum(jnp.linalg.norm(M), tiny)
-        Mn = M / safe
+    def log_norm(M):
+        return jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny))
+
+    def cond(c):
+        k, M, logr, w, ln = c
+        return (k < squarings) & ~(logr + w * ln < log_thr) & jnp.isfinite(ln)
+
+    def body(c):
+        k, M, logr, w, ln = c
+        Mn = M / jnp.exp(ln)
         M2 = Mn @ Mn
-        return M2 @ M2, logr + jnp.log(safe) * w, w / 4.0
+        return k + 1, M2, logr + ln * w, w / 2.0, log_norm(M2)
 
-    one = jnp.ones((), M.dtype)
-    M, logr, w = lax.fori_loop(0, squarings // 2, body, (M, jnp.zeros((), M.dtype), one))
-    if squarings % 2:
-        safe = jnp.maximum(jnp.linalg.norm(M), tiny)
-        Mn = M / safe
-        logr = logr + jnp.log(safe) * w
-        M = Mn @ Mn
-        w = w / 2.0
-    logr = logr + jnp.log(jnp.maximum(jnp.linalg.norm(M), tiny)) * w
-    return jnp.where(jnp.all(jnp.isfinite(M)), jnp.exp(logr), jnp.inf)
+    zero, one = jnp.zeros((), M.dtype), jnp.ones((), M.dtype)
+    k, M, logr, w, ln = lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), M, zero, one, log_norm(M)))
+    return (logr + w * ln < log_thr) & jnp.isfinite(ln) & jnp.all(jnp.isfinite(M)), k
 
 
 def _exceeds(M: jax.Array, tau, method) -> jax.Array:
@@ -607,8 +620,9 @@ def _proven(M, X, opts, unroll):
 
 
 def _estimate_stable(M, opts):
-    """``rho(M) < 1 - margin`` by the looped estimate (where the proof fails)."""
-    return _spectral_radius_looped(M, opts.rho_squarings) < 1.0 - _margin(opts, M.dtype)
+    """``rho(M) < 1 - margin`` by Gelfand's bound on normalized squarings, stopping at the first
+    power that proves it (:func:`_radius_below`; where the Lyapunov proof fails)."""
+    return _radius_below(M, 1.0 - _margin(opts, M.dtype), opts.rho_squarings)[0]
 
 
 def _stability(args, K, X, opts, discrete, unroll):
@@ -617,8 +631,8 @@ def _stability(args, K, X, opts, discrete, unroll):
 
     ``rho`` is the reported estimate (unrolled squarings; a program that does not read it
     drops them, XLA's dead-code pass); 0 where ``opts.check_stability`` is False.
-    ``stable`` is the Lyapunov proof (:func:`_lyapunov_proves`), and the looped estimate
-    only where the proof fails (a ``lax.cond``). The proof holds for both equations:
+    ``stable`` is the Lyapunov proof (:func:`_lyapunov_proves`), and Gelfand's bound
+    (:func:`_estimate_stable`) only where the proof fails (a ``lax.cond``). The proof holds for both equations:
     DARE ``X - Ac'XAc = W``; CARE ``Ac'X + XAc = -W`` gives, for the Cayley image ``C``,
     ``X - C'XC = 2g (Ac - gI)^-T W (Ac - gI)^-1``, with ``W = Q + K'RK`` (``- SK - K'S'``).
     """
@@ -633,7 +647,7 @@ def _stability(args, K, X, opts, discrete, unroll):
 def _finish(args, X, iters, converged, opts, discrete, unroll):
     """Newton refinement where the doubling's residual is above ``refine_tol`` (a
     ``lax.cond``: skipped work is not done), then the certificate values (residual, rho,
-    stable): ``stable`` is the Lyapunov proof, and the (looped) estimate only where the
+    stable): ``stable`` is the Lyapunov proof, and Gelfand's bound only where the
     proof fails (:func:`_stability`)."""
     residual, K = _residual(args, X, discrete, unroll)
     if opts.newton_steps > 0:
