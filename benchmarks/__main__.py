@@ -35,6 +35,10 @@ REGISTRY: dict[str, str] = {
 #: the ``mpnc`` commands that fly single flights do.
 BATCHED = ("montecarlo", "distributed")
 
+#: ``--dtype`` values, and the benchmarks that take one (their ``run`` has a ``dtype`` parameter).
+DTYPES = ("float64", "float32")
+WITH_DTYPE = ("riccati", "flight", "montecarlo")
+
 
 def _common_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
@@ -45,6 +49,10 @@ def _common_parser() -> argparse.ArgumentParser:
     g.add_argument("--cpu-devices", type=int, default=None, metavar="N",
                    help="expose N CPU devices (jax_num_cpu_devices; set before JAX starts) so batched "
                         "programs shard over them (flight batch rows, montecarlo)")
+    g.add_argument("--dtype", choices=DTYPES, default="float64",
+                   help="floating-point type of the timed programs (default float64): float32 solves "
+                        "the Riccati systems and flies the flights in float32, after the set-up (trim, "
+                        "linearization, designs) ran in float64; only " + ", ".join(WITH_DTYPE))
     return p
 
 
@@ -113,13 +121,19 @@ def main(argv=None) -> int:
         kwargs["argv"] = extra
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if "dtype" in params:
+        kwargs["dtype"] = args.dtype
+    elif args.dtype != "float64":
+        parser.error(f"--dtype {args.dtype}: {args.name} runs in float64 only (--dtype is for "
+                     f"{', '.join(WITH_DTYPE)})")
     report = module.run(quick=args.quick, **kwargs)
     report["benchmark"] = args.name
     report["quick"] = args.quick
+    report["dtype"] = args.dtype
     report["machine"] = _common.machine_info()
     report["peak_rss_mb"] = _common.peak_rss_mb()
     m = report["machine"]
-    print(f"# {args.name}{' (quick)' if args.quick else ''}: {m['cpu']}, {m['cores']} cores, "
+    print(f"# {args.name}{' (quick)' if args.quick else ''}, {args.dtype}: {m['cpu']}, {m['cores']} cores, "
           f"jax {m['jax']} ({m['backend']}), scipy {m['scipy']}, {m['date_utc']}"
           + (f", XLA_FLAGS={m['env']['XLA_FLAGS']}" if m["env"].get("XLA_FLAGS") else ""))
     print()

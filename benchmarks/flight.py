@@ -75,6 +75,7 @@ def single_row(sc, steps, repeats: int, controller="sdre") -> dict:
     med = statistics.median(runs)
     return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": first.compile_seconds,
             "per_flight_s": med, "n_steps": spec.n_steps, "cost": m["cost"], "crashed": m["crashed"],
+            "flown_dtype": str(first.records.x.dtype),
             "xla_mem_mb": xla_memory_mb(compiled).get("total_mb", float("nan")),
             "real_time_factor": spec.n_steps * float(sc.model.dt) / med}
 
@@ -134,6 +135,7 @@ def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0, controller="sd
         s0 = np.asarray(sc.s0)
         items = rng.uniform(-1e-3, 1e-3, size=(batch, s0.size)) * np.maximum(np.abs(s0), 1.0)
         fn, perturbed = _offset_flight, "initial state +-1e-3"
+    items = np.asarray(items, dtype=sc.s0.dtype)   # no float64 leaf in a float32 flight
     shared = (spec, sc.s0, jax.random.PRNGKey(0))
 
     t0 = time.perf_counter()
@@ -150,6 +152,7 @@ def batch_row(sc, steps, batch: int, repeats: int, seed: int = 0, controller="sd
     return {"median_s": med, "p95_s": float(np.percentile(runs, 95)), "compile_s": max(first - med, 0.0),
             "per_flight_s": med / batch, "batch": batch, "n_steps": spec.n_steps, "devices": batch_mesh().devices.size,
             "cost": float(np.median(np.asarray(costs))), "crashed_count": int((codes != 0).sum()),
+            "flown_dtype": str(costs.dtype),
             "xla_mem_mb": sum(mem.values()) / 2 ** 20 if mem else float("nan"), "perturbed": perturbed}
 
 
@@ -177,10 +180,16 @@ def options(quick: bool = False) -> argparse.ArgumentParser:
     return p
 
 
-def run(quick: bool = False, out=None, argv=()) -> dict:
+def run(quick: bool = False, out=None, argv=(), dtype: str = "float64") -> dict:
+    """``dtype``: of the timed flights (the scenario is built in float64, then its floating-point
+    leaves cast: :func:`mpnc_jax.pytree.cast_floating`); the python-control peer flies float64."""
+    from mpnc_jax.pytree import cast_floating
+
     a = options(quick).parse_args(list(argv or []))
-    _, sc, sys_settings = load_scenario(a.system, a.speed)
+    _, sc64, sys_settings = load_scenario(a.system, a.speed)
+    sc = sc64 if dtype == "float64" else cast_floating(sc64, jnp.dtype(dtype))
     steps_s = a.steps if a.steps is not None else "all"
+    sys_settings = {**sys_settings, "dtype": dtype}
     base = {**sys_settings, "steps": steps_s}
     # row keys: the samples and the system, so that runs of two systems never mix on resume
     key_s = f"{steps_s}|" + "|".join(f"{k}={v}" for k, v in sys_settings.items())
@@ -211,7 +220,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
     if has_peer:
         r_peer = store.run(f"peer python-control|{key_s}",
                            {"task": "python-control loop (control.dlqr per step)", **base},
-                           lambda: peer_row(sc, a.steps))
+                           lambda: peer_row(sc64, a.steps))
     else:
         r_peer = {"task": "python-control loop (control.dlqr per step)", "status": "skipped", "error": why, **base}
         notes.append(f"python-control peer skipped: {why}")
@@ -255,5 +264,5 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
         f"peak RSS {peak_rss_mb():.0f} MiB; CPU shared with other sessions (load average in each row).",
     ]
     columns = ["task", "status", "median_s", "p95_s", "per_flight_s", "compile_s", "ratio", "goal", "met",
-               "cost", "xla_mem_mb"]
+               "cost", "xla_mem_mb", "flown_dtype"]
     return {"rows": rows, "columns": columns, "notes": notes}

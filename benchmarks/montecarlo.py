@@ -100,25 +100,52 @@ def options(quick: bool = False):
     return p
 
 
-def run(quick: bool = False, out=None, argv=()) -> dict:
+def _flown_dtype(sc, ctrl, pert, steps) -> str:
+    """The floating-point type(s) a Monte-Carlo flight of these settings runs in, read off its
+    traced program (truth state and control records): ``float32``, or ``s float64, u float32``."""
+    from mpnc_jax.flight import FlightSpec, fly_scan
+    from mpnc_jax.montecarlo import NoPerturbation
+
+    pert = NoPerturbation(truth=sc.truth) if pert is None else pert
+
+    def records(key):
+        truth, s0, _ = pert.sample(sc.model, sc.s0, key)
+        spec = FlightSpec(truth=truth, model=sc.model, controller=ctrl, task=sc.task, weights=sc.weights,
+                          monitor=sc.monitor, n_steps=steps)
+        return fly_scan(spec, s0, jax.random.PRNGKey(0))[0]
+
+    r = jax.eval_shape(records, jax.random.PRNGKey(0))
+    s, u = str(r.s.dtype), str(r.u.dtype)
+    return s if s == u else f"s {s}, u {u}"
+
+
+def run(quick: bool = False, out=None, argv=(), dtype: str = "float64") -> dict:
+    """``dtype``: of the timed flights (the scenario, its perturbation and the frozen network are
+    built in float64, then their floating-point leaves cast: :func:`mpnc_jax.pytree.cast_floating`;
+    the 1 -> 2 device scaling subprocess flies float64)."""
     from mpnc_jax import registry
     from mpnc_jax.montecarlo import run_montecarlo, train_frozen_mpnc
+    from mpnc_jax.pytree import cast_floating
     from mpnc_jax.scenario import make_controller
 
     o = options(quick).parse_args(list(argv or []))
     system = registry.get(o.system)
-    sc = system.build()
-    pert = perturbation_of(system, sc)
+    sc64 = system.build()
+    pert64 = perturbation_of(system, sc64)
+    cast = (lambda t: t) if dtype == "float64" else (lambda t: cast_floating(t, jax.numpy.dtype(dtype)))
+    sc, pert = cast(sc64), cast(pert64)
     steps = o.steps or (40 if quick else sc.n_steps)
     batches = tuple(int(b) for b in o.batches.split(",")) if o.batches else ((1, 16) if quick else (1, 16, 64, 256, 1024))
     names = [c.strip() for c in o.controllers.split(",") if c.strip()]
     sb = o.scaling_batch if o.scaling_batch is not None else (16 if quick else 64)
     t0 = time.perf_counter()
-    frozen = train_frozen_mpnc(sc, steps, 0, **(QUICK_MPNC if quick else {})) if "mpnc-frozen" in names else None
+    frozen = (cast(train_frozen_mpnc(sc64, steps, 0, **(QUICK_MPNC if quick else {})))
+              if "mpnc-frozen" in names else None)
     train_s = time.perf_counter() - t0
     rows = []
     for name in names:
         ctrl = frozen if name == "mpnc-frozen" else make_controller(name, sc)
+        flown = _flown_dtype(sc, ctrl, pert, steps)
         for B in batches:
             kw = dict(n_steps=steps)
             t0 = time.perf_counter()
@@ -131,7 +158,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
             rows.append({"controller": name, "batch": B, "n_steps": steps, "first_call_s": first, "wall_s": wall,
                          "flights_per_s": B / wall, "flight_samples_per_s": B * steps / wall,
                          "compiled_bytes_per_flight": mem, "peak_rss_mb": peak_rss_mb(),
-                         "crash_rate": res.summary["crash_rate"]})
+                         "crash_rate": res.summary["crash_rate"], "flown_dtype": flown})
     scal = _scaling(sb, steps, system.name) if sb > 0 else None
     sdre_big = [r for r in rows if r["controller"] == "sdre" and r["batch"] == max(batches)]
     est_1024 = 1024 * sc.n_steps / sdre_big[0]["flight_samples_per_s"] if sdre_big else float("nan")
@@ -144,7 +171,7 @@ def run(quick: bool = False, out=None, argv=()) -> dict:
              f"{est_1024:.0f} s",
              f"jax devices here: {len(jax.devices())}"]
     cols = ["controller", "batch", "n_steps", "first_call_s", "wall_s", "flights_per_s", "flight_samples_per_s",
-            "compiled_bytes_per_flight", "peak_rss_mb", "crash_rate"]
+            "compiled_bytes_per_flight", "peak_rss_mb", "crash_rate", "flown_dtype"]
     return {"rows": rows, "columns": cols, "notes": notes, "scaling": scal, "estimate_1024_full_path_s": est_1024}
 
 

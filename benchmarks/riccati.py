@@ -115,19 +115,19 @@ def _scipy_loop(fn, systems, k):
     return times
 
 
-def single_stats(n: int, m: int, repeats: int, number: int) -> dict:
+def single_stats(n: int, m: int, repeats: int, number: int, dtype: str = "float64") -> dict:
     """``_interleaved`` statistics of ``jit(solve_dare)`` on the benchmark's first system
     (:func:`c2d_systems` draws its systems in order: the first does not depend on the count)."""
     A, B, Q, R, _, _ = c2d_systems(1, n, m)
-    args1 = tuple(jnp.asarray(x[0]) for x in (A, B, Q, R))
+    args1 = tuple(jnp.asarray(x[0], dtype) for x in (A, B, Q, R))
     return _interleaved([jax.jit(solve_dare)], args1, repeats=repeats, number=number)[0]
 
 
-def _single_sync_dispatch(n: int, m: int, repeats: int, number: int) -> dict | None:
+def _single_sync_dispatch(n: int, m: int, repeats: int, number: int, dtype: str) -> dict | None:
     """:func:`single_stats` in a child process with synchronous CPU dispatch (None if it failed)."""
     code = ("import json, jax; jax.config.update('jax_cpu_enable_async_dispatch', False); "
             "jax.config.update('jax_enable_x64', True); from benchmarks.riccati import single_stats; "
-            f"print(json.dumps(single_stats({n}, {m}, {repeats}, {number})))")
+            f"print(json.dumps(single_stats({n}, {m}, {repeats}, {number}, {dtype!r})))")
     root = str(Path(__file__).resolve().parent.parent)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
     try:
@@ -137,7 +137,9 @@ def _single_sync_dispatch(n: int, m: int, repeats: int, number: int) -> dict | N
         return None
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, dtype: str = "float64") -> dict:
+    """``dtype``: of the JAX solves (the systems are drawn in float64 and cast); scipy's
+    reference solves run in float64 whatever it is."""
     # quick: tiny n keeps the unrolled Gauss-Jordan (and so the compiles) small.
     n, m = (2, 1) if quick else (12, 4)
     batch = 8 if quick else 1000
@@ -147,7 +149,7 @@ def run(quick: bool = False) -> dict:
 
     A, B, Q, R, Ac, Bc = c2d_systems(batch, n, m)
     W = np.random.default_rng(1).normal(size=(batch, n, n))
-    jA, jB, jQ, jR, jAc, jBc, jW = map(jnp.asarray, (A, B, Q, R, Ac, Bc, W))
+    jA, jB, jQ, jR, jAc, jBc, jW = (jnp.asarray(x, dtype) for x in (A, B, Q, R, Ac, Bc, W))
 
     # ---- scipy, per call, same process
     sd = np.median(_scipy_loop(sl.solve_discrete_are, (A, B, Q, R), n_scipy))
@@ -181,7 +183,7 @@ def run(quick: bool = False) -> dict:
     t_batch_unc = time_fn(batched_unc, jA, jB, jQ, jR, repeats=repeats)
     t_vg1 = time_fn(vg_single, *args1, jW[0], repeats=repeats, number=number)
     t_vgb = time_fn(vg_batched, jA, jB, jQ, jR, jW, repeats=repeats)
-    t_sync = None if quick else _single_sync_dispatch(n, m, repeats, number)
+    t_sync = None if quick else _single_sync_dispatch(n, m, repeats, number, dtype)
 
     # ---- accuracy / certificate on the batch
     sol = jax.jit(jax.vmap(solve_dare_certified))(jA, jB, jQ, jR)
@@ -266,6 +268,7 @@ def run(quick: bool = False) -> dict:
          "single solve with synchronous dispatch: the child process failed" if t_sync is None else
          f"single solve with synchronous dispatch (child process): {t_sync['median_s'] * ms:.3f} ms against "
          f"{t_single['median_s'] * ms:.3f} ms here ({t_single['median_s'] / t_sync['median_s']:.2f}x)"),
+        f"dtype of the JAX solves: {sol.P.dtype} (scipy: float64).",
         f"scipy: median of {n_scipy} calls; jax: median of {repeats} samples "
         f"({number} calls each for single rows); first (compiling) call excluded.",
     ]

@@ -32,10 +32,12 @@ import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 from flax import serialization
 from jax.tree_util import GetAttrKey
 
-__all__ = ["PyTreeNode", "dataclass", "field", "is_concrete"]
+__all__ = ["PyTreeNode", "cast_floating", "dataclass", "field", "is_concrete"]
 
 _MARK = "_mpnc_pytree"
 
@@ -44,6 +46,20 @@ def is_concrete(*xs) -> bool:
     """True when none of ``xs`` is a JAX tracer (``None`` entries are skipped): the call runs
     eagerly, so values may be read on the host (input checks, eager-only errors)."""
     return not any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
+
+
+def cast_floating(tree, dtype):
+    """``tree`` with every real floating-point array leaf (JAX or NumPy) cast to ``dtype``, as
+    JAX arrays; integer, boolean and complex arrays, Python scalars, other leaves and static
+    fields unchanged. E.g. a scenario built (trimmed, linearized, designed) in float64 and
+    flown in float32: ``flight_spec(cast_floating(sc, jnp.float32), ...)``. Values outside
+    ``dtype``'s range become inf; nothing checks that here."""
+    def cast(a):
+        if isinstance(a, (jax.Array, np.ndarray)) and jnp.issubdtype(a.dtype, jnp.floating):
+            return jnp.asarray(a, dtype)
+        return a
+
+    return jax.tree.map(cast, tree)
 
 
 def field(pytree_node: bool = True, **kwargs) -> Any:

@@ -201,6 +201,51 @@ def test_flight_on_another_system_via_dispatcher(other_system, tmp_path, capsys)
     assert rep["rows"][2]["perturbed"].startswith("initial state") and rep["rows"][2]["system"] == other_system
 
 
+def test_float32_flight_and_montecarlo_rows_fly_float32(other_system, tmp_path, capsys):
+    """``--dtype float32``: the flights of the rows run in float32 (read off the records and the
+    traced Monte-Carlo program), close to float64's, with float64 rows kept apart on resume."""
+    from benchmarks import montecarlo
+    from benchmarks.__main__ import main
+
+    argv = ["--quick", "--out", str(tmp_path), "--system", other_system, "--steps", "4", "--batch", "2",
+            "--repeats", "1"]
+    assert main(["flight", *argv, "--dtype", "float32"]) == 0
+    assert "flight (quick), float32:" in capsys.readouterr().out
+    rep32 = json.loads((tmp_path / "flight.json").read_text())
+    assert rep32["dtype"] == "float32"
+    assert main(["flight", *argv]) == 0
+    rep64 = json.loads((tmp_path / "flight.json").read_text())
+    r32 = {r["task"]: r for r in rep32["rows"]}
+    r64 = {r["task"]: r for r in rep64["rows"]}
+    for task in ("SDRE flight jit(fly_scan)", "context: LQ flight jit(fly_scan) (no Riccati)"):
+        assert r32[task]["flown_dtype"] == "float32" and r64[task]["flown_dtype"] == "float64", task
+        assert r32[task]["dtype"] == "float32" and r64[task]["dtype"] == "float64"
+        assert r32[task]["cost"] == pytest.approx(r64[task]["cost"], rel=1e-4), task   # float32: ~1e-7 per step
+    assert r32["SDRE batch vmap(fly_scan) B=2 on 1 device(s)"]["flown_dtype"] == "float32"
+    rep = montecarlo.run(quick=True, argv=["--system", other_system, "--batches", "2", "--steps", "6",
+                                           "--controllers", "sdre", "--scaling-batch", "0"], dtype="float32")
+    (row,) = rep["rows"]
+    assert row["flown_dtype"] == "float32" and row["crash_rate"] == 0.0
+
+
+def test_dtype_is_refused_by_benchmarks_without_it_before_any_work(capsys):
+    import importlib
+    import inspect
+
+    from benchmarks.__main__ import REGISTRY, WITH_DTYPE, main
+
+    has = {n for n, m in REGISTRY.items() if "dtype" in inspect.signature(importlib.import_module(m).run).parameters}
+    assert has == set(WITH_DTYPE)
+    with pytest.raises(SystemExit) as ex:
+        main(["levels", "--quick", "--dtype", "float32"])
+    assert ex.value.code == 2
+    err = capsys.readouterr().err
+    assert "--dtype float32: levels runs in float64 only" in err and "riccati, flight, montecarlo" in err
+    with pytest.raises(SystemExit) as ex:
+        main(["flight", "--dtype", "float16"])
+    assert ex.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_peers_quick_on_another_system(other_system):
     from benchmarks import peers

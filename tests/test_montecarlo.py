@@ -155,6 +155,9 @@ def test_perturbation_apply_and_validation(sc):
         unc.apply(p, pert.replace(mass=-1.0))
     # samples respect the truncation and have roughly the documented spread
     z = jax.vmap(lambda k: unc.sample(k, 1.0))(jax.random.split(jax.random.PRNGKey(0), 4000))
+    assert z.tau_servo.dtype == jnp.float64                       # a Python float scale: the default type
+    z32 = unc.sample(jax.random.PRNGKey(0), jnp.float32(1.0))     # a float32 scale: a float32 flight's draw
+    assert {getattr(z32, f).dtype for f in unc.MULTIPLIERS + unc.OFFSETS} == {jnp.dtype(jnp.float32)}
     m = np.asarray(z.tau_servo)
     assert np.all(np.abs(m - 1) <= 2 * 0.2 + 1e-12)
     # std of N(0,1) truncated at +-2 is 0.8796

@@ -106,3 +106,21 @@ def test_flax_serialization_round_trip():
     assert a.n == 7 and a.x.tolist() == [0.0, 1.0, 2.0]            # static fields come from the target
     with pytest.raises(ValueError, match="lacks"):
         serialization.from_state_dict(_A(), {})
+
+
+def test_cast_floating_casts_real_floating_leaves_only():
+    from mpnc_jax.mpnc.cost import CostWeights
+
+    w = CostWeights.create(np.diag([1.0, 2.0]), np.eye(1) * 0.5, np.eye(1) * 3.0)
+    tree = {"w": w, "i": np.arange(3), "b": jnp.ones(2, bool), "c": jnp.ones(2, jnp.complex64), "py": 0.25,
+            "a": _A(jnp.linspace(0.0, 1.0, 3), 7)}
+    out = pytree.cast_floating(tree, jnp.float32)
+    for leaf in jax.tree.leaves(out["w"]):
+        assert isinstance(leaf, jax.Array) and leaf.dtype == jnp.float32
+    assert type(out["w"]) is CostWeights and out["a"].n == 7 and out["a"].x.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(out["a"].x), [0.0, 0.5, 1.0])
+    assert out["i"] is tree["i"] and out["b"] is tree["b"] and out["c"] is tree["c"] and out["py"] == 0.25
+    # and back: float32 values are exact in float64
+    back = pytree.cast_floating(out, jnp.float64)
+    assert back["w"].Q.dtype == jnp.float64
+    np.testing.assert_array_equal(np.asarray(back["w"].Q), np.asarray(w.Q))

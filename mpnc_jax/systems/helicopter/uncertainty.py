@@ -87,9 +87,10 @@ def check_servo_integrable(params: HelicopterParams, scale: float, sigma: Pertur
 
 
 def sample(key: jax.Array, scale, sigma: Perturbation = SIGMA, truncate: float = 2.0) -> Perturbation:
-    """Draw a :class:`Perturbation` (jittable, vmappable over ``key``; ``scale`` may be traced)."""
+    """Draw a :class:`Perturbation` (jittable, vmappable over ``key``; ``scale`` may be traced), in
+    ``scale``'s floating-point type (a Python float: the default, float64 under x64)."""
     names = MULTIPLIERS + OFFSETS
-    z = jax.random.truncated_normal(key, -truncate, truncate, (len(names),), dtype=jnp.result_type(float))
+    z = jax.random.truncated_normal(key, -truncate, truncate, (len(names),), dtype=jnp.result_type(scale, 0.0))
     vals = {}
     for i, n in enumerate(names):
         base = 1.0 if n in MULTIPLIERS else 0.0
