@@ -269,7 +269,7 @@ def _radius_below(M: jax.Array, threshold: float, squarings: int) -> tuple[jax.A
 
     zero, one = jnp.zeros((), M.dtype), jnp.ones((), M.dtype)
     k, M, logr, w, ln = lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), M, zero, one, log_norm(M)))
-    return (logr + w * ln < log_thr) & jnp.isfinite(ln) & jnp.all(jnp.isfinite(M)), k
+    return (logr + w * ln < log_thr) & jnp.isfinite(ln), k      # a NaN or inf entry makes ln so
 
 
 def _exceeds(M: jax.Array, tau, method) -> jax.Array:
