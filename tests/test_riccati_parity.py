@@ -66,8 +66,8 @@ REFUSED_LIKE_SCIPY = {
     16: "CAREX #17 (21-chain, single input, solution entries over ~20 decades): residual 7.7e-6 > "
         "sqrt(eps); scipy fails its residual test too",
 }
-# CAREX #12: refused on the AMD EPYC VMs (XLA's default and level-0 code alike) and on an
-# Intel Xeon at XLA's default level; on that Xeon at backend optimization level 0 (the
+# CAREX #12: refused in the AMD EPYC VMs' CI runs (the suite's level 0) and on an Intel
+# Xeon at XLA's default level; on that Xeon at backend optimization level 0 (the
 # suite's, conftest.py) the SDA-C converges in 9 iterations to a relative residual of
 # 1.4e-16 with closed-loop eigenvalues -3e6, -2e6, -1e6 (scipy's answer: residual 3.6e-4).
 ACCEPTED_ON_SOME_CPUS = {11}
