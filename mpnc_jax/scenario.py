@@ -36,6 +36,7 @@ from mpnc_jax.compile import SETUP_COMPILER_OPTIONS, jit
 from mpnc_jax.control.feedback import HeadingLQController, LQController, SDREController, design_lq_gain
 from mpnc_jax.control.sdre import SDRE
 from mpnc_jax.flight import FlightSpec
+from mpnc_jax.linalg.options import DEFAULT_OPTIONS, RiccatiOptions
 from mpnc_jax.mpnc.cost import CostWeights
 from mpnc_jax.mpnc.optim import Optimizer
 from mpnc_jax.mpnc.policy import concat_features
@@ -251,9 +252,21 @@ def mpnc_controller(sc: Scenario, *, level=None, hidden: int | None = None, hori
                                  sdre=sdre_design(sc))
 
 
-def sdre_design(sc: Scenario) -> SDRE:
-    """The scenario's one SDRE design object: its weights, the LQ gain as fallback."""
-    return SDRE(sc.weights.Q, sc.weights.R, sc.lq_gain)
+#: Riccati settings of the SDRE controller flown on its own (``make_controller("sdre")``):
+#: the doubling's per-iteration solve as an unrolled elimination
+#: (:class:`~mpnc_jax.linalg.RiccatiOptions` ``unbatched="unrolled"``), so that its loop holds
+#: no library call and XLA:CPU compiles the whole doubling iteration into one function
+#: (jaxlib 0.12 with its defaults, jaxlib 0.10 with :func:`mpnc_jax.xla_cpu.hoist_small_loops`).
+#: It costs compile time and pays in programs that solve hundreds of DAREs (a flight: one per
+#: sample). Batched (vmapped) solves ignore it. MPNC's inner SDRE keeps the default settings:
+#: its programs are dominated by the training's compile, not by these solves.
+SDRE_FLIGHT_OPTIONS = RiccatiOptions(unbatched="unrolled")
+
+
+def sdre_design(sc: Scenario, options: RiccatiOptions = DEFAULT_OPTIONS) -> SDRE:
+    """The scenario's one SDRE design object: its weights, the LQ gain as fallback, and the
+    Riccati settings ``options`` (static)."""
+    return SDRE(sc.weights.Q, sc.weights.R, sc.lq_gain, options=options)
 
 
 def make_controller(name: str, sc: Scenario, **mpnc_options):
@@ -267,7 +280,7 @@ def make_controller(name: str, sc: Scenario, **mpnc_options):
                              f"{type(sc.task).__name__} declares none")
         return HeadingLQController(K=sc.lq_gain, psi_design=sc.x0[sc.task.heading_index])
     if name == "sdre":
-        return SDREController(sdre=sdre_design(sc))
+        return SDREController(sdre=sdre_design(sc, SDRE_FLIGHT_OPTIONS))
     if name == "mpnc":
         return mpnc_controller(sc, **mpnc_options)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")

@@ -12,7 +12,10 @@ jaxlib 0.10.2 (what pip installs on Python 3.11) leaves those loops to the thunk
 jaxlib 0.12.1 (Python 3.12+) hoists them with its defaults. With the threshold at 64 KiB,
 jaxlib 0.10.2 flew the helicopter's LQ flight ~3x faster and its SDRE flight ~1.25x faster,
 for up to ~1 s more compile time per flight program; on jaxlib 0.12.1 the setting changed
-nothing measurable (``benchmarks/RESULTS.md``, session 18).
+nothing measurable (``benchmarks/RESULTS.md``, session 18). The threshold is now 256 KiB: the
+SDRE controller's doubling iteration written without library calls
+(:data:`mpnc_jax.scenario.SDRE_FLIGHT_OPTIONS`) is hoisted only above 128 KiB; with it the
+SDRE flight ran in 0.055 s instead of 0.067 s on jaxlib 0.10.2 (session 21).
 
 The threshold is not a per-program compiler option (XLA rejects it in ``compiler_options``);
 only the ``XLA_FLAGS`` environment variable sets it, once per process, before JAX starts its
@@ -26,7 +29,7 @@ vmapped batches) gained nothing (19.2 / 9.7 s cold / warm without, 20.2 / 9.9 s 
 flights on jaxlib < 0.12, call it before the first JAX computation, or set the variable
 yourself::
 
-    XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=65536
+    XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=262144
 
 It is left alone where it cannot act or should not: jaxlib >= 0.12 (hoists these loops by
 default; a later XLA may not know the option), an ``XLA_FLAGS`` that already names
@@ -47,9 +50,11 @@ __all__ = ["HOIST_OPTION", "HOIST_BYTES", "hoist_flag", "hoist_small_loops", "us
 EXTRA_OPTIONS = "xla_backend_extra_options"
 #: The key of ``--xla_backend_extra_options`` that sets XLA:CPU's small-loop threshold (bytes).
 HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
-#: The threshold set by :func:`hoist_small_loops`, bytes. On jaxlib 0.10.2 the helicopter's SDRE
-#: flight ran as fast with it as with 1e8 (everything eligible), so nothing larger is needed.
-HOIST_BYTES = 65536
+#: The threshold set by :func:`hoist_small_loops`, bytes. On jaxlib 0.10.2 the doubling loop of
+#: the SDRE flight's Riccati solves (``RiccatiOptions(unbatched="unrolled")``, n = 12) is
+#: hoisted at 256 KiB and not at 128 KiB (45 / 36 us per solve in a scan of the flight's 450
+#: against 60-79 us); larger values (1 MiB, 1e8) gained nothing more (session 21).
+HOIST_BYTES = 262144
 #: First jaxlib version measured to hoist the flights' loops with its defaults.
 _HOISTS_BY_DEFAULT = (0, 12)
 

@@ -444,6 +444,57 @@ def test_unbatched_methods_match_the_elimination_and_stay_out_of_vmapped_program
                 assert _relerr(np.asarray(a.K), np.asarray(b.K)) < 1e-11
 
 
+def _region(text, i):
+    """The text of the brace-delimited region whose ``{`` is at or after ``i``."""
+    i = text.index("{", i)
+    depth, j = 1, i + 1
+    while depth:
+        depth += {"{": 1, "}": -1}.get(text[j], 0)
+        j += 1
+    return text[i:j]
+
+
+def _loops_with_lapack(text):
+    """(loops, of which reach a LAPACK call) in a lowered module's text: the ``do`` region of
+    every ``stablehlo.while``, a LAPACK call counted where the region holds one directly or
+    through the functions it calls (``jnp.linalg.solve`` is a private function of its own)."""
+    funcs = {m.group(1): _region(text, m.end()) for m in re.finditer(r"func\.func \w* ?@([\w.$-]+)\(", text)}
+    memo = {}
+
+    def reaches(region, seen=()):
+        if "lapack" in region:
+            return True
+        for name in re.findall(r"call @([\w.$-]+)\(", region):
+            if name not in memo and name not in seen:
+                memo[name] = reaches(funcs.get(name, ""), seen + (name,))
+            if memo.get(name):
+                return True
+        return False
+
+    bodies = [_region(text, text.index("} do {", m.end()) + 4) for m in re.finditer(r"stablehlo\.while", text)]
+    return len(bodies), sum(reaches(b) for b in bodies)
+
+
+def test_unrolled_unbatched_solve_keeps_library_calls_out_of_the_doubling_loop():
+    """``unbatched="unrolled"`` (the SDRE controller's flight setting): no while loop of a
+    single certified DARE holds a LAPACK call, so XLA:CPU can compile the doubling iteration
+    into one function; ``"fused"`` (the default) solves inside its doubling loop by LAPACK LU.
+    Both agree to round-off (``test_unbatched_methods_match_the_elimination...``). Without the
+    Newton fallback, as an SDRE design with definite weights solves (``SDRE.solve_options``):
+    that loop, run only where the doubling breaks down, solves by LU in both."""
+    from mpnc_jax.linalg import RiccatiOptions
+
+    A, B, Q, R = batch(dare_system, "c2d", 45, 12, 4, count=1)
+    text = {k: jax.jit(lambda *a, o=RiccatiOptions(unbatched=k, fallback_newton=0):
+                       solve_dare_certified(*a, options=o).K)
+            .lower(A[0], B[0], Q[0], R[0]).as_text() for k in ("fused", "unrolled")}
+    loops, with_lapack = _loops_with_lapack(text["fused"])
+    assert with_lapack >= 1, (loops, with_lapack)
+    loops, with_lapack = _loops_with_lapack(text["unrolled"])
+    assert loops >= 1 and with_lapack == 0, (loops, with_lapack)
+    assert "lapack" in text["unrolled"]   # the one-off solves (gain, refinement, proof) stay LAPACK
+
+
 def _dots(text):
     return text.count("stablehlo.dot_general")
 

@@ -65,6 +65,26 @@ def test_every_controller_flies_a_plant_the_factory_never_saw():
         make_controller("pid", sc)
 
 
+def test_the_sdre_controller_flies_the_unrolled_solve_and_mpnc_keeps_the_default():
+    """``make_controller("sdre")`` solves with SDRE_FLIGHT_OPTIONS (the doubling's solve an
+    unrolled elimination: no library call in its loop), MPNC's inner SDRE with the defaults;
+    the flight agrees with one flown on the default settings to round-off."""
+    from mpnc_jax.control.feedback import SDREController
+    from mpnc_jax.linalg.options import DEFAULT_OPTIONS
+    from mpnc_jax.scenario import SDRE_FLIGHT_OPTIONS, sdre_design
+
+    sc = _scenario()
+    flown = make_controller("sdre", sc)
+    assert flown.sdre.options == SDRE_FLIGHT_OPTIONS and SDRE_FLIGHT_OPTIONS.unbatched == "unrolled"
+    assert SDRE_FLIGHT_OPTIONS.replace(unbatched=DEFAULT_OPTIONS.unbatched) == DEFAULT_OPTIONS
+    assert make_controller("mpnc", sc, hidden=8, horizon=6, update=3, epochs=2).sdre.options == DEFAULT_OPTIONS
+    a = fly(flight_spec(sc, flown), sc.s0).records
+    b = fly(flight_spec(sc, SDREController(sdre=sdre_design(sc))), sc.s0).records
+    assert bool(np.all(np.asarray(a.info["sdre_ok"]))) and bool(np.all(np.asarray(b.info["sdre_ok"])))
+    np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(float(np.sum(a.cost)), float(np.sum(b.cost)), rtol=1e-12)
+
+
 def test_trajectory_task_from_a_function_of_time_gives_position_metrics():
     task = TrajectoryTask.from_function(lambda t: jnp.array([jnp.sin(t), jnp.cos(t)]), 60, 0.1,
                                         position_index=(0,), position_units="m")

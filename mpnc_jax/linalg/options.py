@@ -76,9 +76,14 @@ class RiccatiOptions(pytree.PyTreeNode):
         which XLA fuses into a few loop kernels instead of one library call (~0.7 us) per
         12 x 12 product, and solves by LAPACK LU; about as much to compile as ``"lu"``.
         ``"unrolled"``: the same, and the doubling's per-iteration solve an unrolled
-        elimination, which XLA fuses too: faster again on jax 0.12 (not on 0.10), at
-        ~1.8-2.4 s more compile time for a flight program with one DARE (a choice for
-        controllers flown many times). Larger ``n``: both as ``"lu"``.
+        elimination, which XLA fuses too, so that the doubling loop holds no library call
+        and XLA:CPU compiles it into one function (jaxlib 0.12 by default; jaxlib 0.10 with
+        the 256 KiB threshold of :func:`mpnc_jax.xla_cpu.hoist_small_loops`). In a program
+        of many solves it is faster (the helicopter flight's 450 DAREs in a scan: 45-48
+        against 79-87 us per solve, both jaxlibs, session 21), as a single call it is not
+        (0.29 against 0.26 ms), and it costs ~0.6-2 s more compile time per program: a
+        choice for controllers flown many times (the SDRE controller flown on its own,
+        :data:`mpnc_jax.scenario.SDRE_FLIGHT_OPTIONS`). Larger ``n``: both as ``"lu"``.
         ``"lu"``: LAPACK LU (``jnp.linalg.solve``, 3 calls per solve) and library
         products. ``"looped"``: the looped elimination (``lax.fori_loop``), the smallest
         program. Batched (vmapped) solves never use LU or the fused products: the chunked
