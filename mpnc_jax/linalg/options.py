@@ -81,7 +81,7 @@ class RiccatiOptions(pytree.PyTreeNode):
         the 256 KiB threshold of :func:`mpnc_jax.xla_cpu.hoist_small_loops`). In a program
         of many solves it is faster (the helicopter flight's 450 DAREs in a scan: 45-48
         against 79-87 us per solve, both jaxlibs, session 21), as a single call it is not
-        (0.29 against 0.26 ms), and it costs ~0.6-2 s more compile time per program: a
+        (0.29 against 0.26 ms), and it costs ~0.2-1 s more compile time per program: a
         choice for controllers flown many times (the SDRE controller flown on its own,
         :data:`mpnc_jax.scenario.SDRE_FLIGHT_OPTIONS`). Larger ``n``: both as ``"lu"``.
         ``"lu"``: LAPACK LU (``jnp.linalg.solve``, 3 calls per solve) and library
