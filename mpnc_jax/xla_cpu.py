@@ -52,8 +52,9 @@ EXTRA_OPTIONS = "xla_backend_extra_options"
 HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 #: The threshold set by :func:`hoist_small_loops`, bytes. On jaxlib 0.10.2 the doubling loop of
 #: the SDRE flight's Riccati solves (``RiccatiOptions(unbatched="unrolled")``, n = 12) is
-#: hoisted at 256 KiB and not at 128 KiB (45 / 36 us per solve in a scan of the flight's 450
-#: against 60-79 us); larger values (1 MiB, 1e8) gained nothing more (session 21).
+#: hoisted at 256 KiB and not at 128 KiB (in a scan of the flight's 450 solves: 35.7 us per
+#: solve at 256 KiB, 59.7 at 128 KiB, 78.8 at 64 KiB); 1 MiB and 1e8 were no faster (54.8,
+#: 45.1 us; session 21).
 HOIST_BYTES = 262144
 #: First jaxlib version measured to hoist the flights' loops with its defaults.
 _HOISTS_BY_DEFAULT = (0, 12)
