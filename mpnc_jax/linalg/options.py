@@ -79,9 +79,9 @@ class RiccatiOptions(pytree.PyTreeNode):
         elimination, which XLA fuses too, so that the doubling loop holds no library call
         and XLA:CPU compiles it into one function (jaxlib 0.12 by default; jaxlib 0.10 with
         the 256 KiB threshold of :func:`mpnc_jax.xla_cpu.hoist_small_loops`). In a program
-        of many solves it is faster (the helicopter flight's 450 DAREs in a scan: 45-48
-        against 79-87 us per solve, both jaxlibs, session 21), as a single call it is not
-        (0.29 against 0.26 ms), and it costs ~0.2-1 s more compile time per program: a
+        of many solves it is faster (the helicopter flight's 450 DAREs in a scan, us per
+        solve: 35.7 against 67.9 on jaxlib 0.10.2 at 256 KiB, 48.5 against 79.4 on jaxlib
+        0.12.1; session 21), as a single call it is not (0.29 against 0.26 ms), and it costs ~0.2-1 s more compile time per program: a
         choice for controllers flown many times (the SDRE controller flown on its own,
         :data:`mpnc_jax.scenario.SDRE_FLIGHT_OPTIONS`). Larger ``n``: both as ``"lu"``.
         ``"lu"``: LAPACK LU (``jnp.linalg.solve``, 3 calls per solve) and library
